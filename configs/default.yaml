@@ -1,0 +1,21 @@
+# The embedded default: the weight-free classical frontend, iSAM2 backend, no loop closure.
+# Every key not named here takes the value documented in dinovo_slam/config.py (REFERENCE.md's DPVO/DINO-VO values).
+frontend:
+  kind: classical
+  patches_per_frame: 100   # DINO-VO default (DPVO uses 96)
+  optimization_window: 10
+  patch_lifetime: 13
+  removal_window: 22
+  keyframe_index: 4
+  keyframe_thresh: 15.0
+  motion_damping: 0.5
+backend:
+  enabled: true
+  relinearize_threshold: 0.1
+  relinearize_skip: 10
+loop:
+  proximity: false
+  classical: false
+runtime:
+  device: auto
+  seed: 0

@@ -1,0 +1,225 @@
+"""Typed configuration: sections, YAML presets, dotted overrides, validation that names the key.
+
+A preset is a YAML file in `configs/` (or any path). It may name a parent with `base: NAME`; its keys
+override the parent's. Command-line overrides (`frontend.patches_per_frame=96`) come last.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class Section(BaseModel):
+    # Unknown keys are errors; assignments are validated too.
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DataConfig(Section):
+    reader: Literal["auto", "kitti", "tum", "euroc", "tartanair", "folder", "video", "rosbag"] = "auto"
+    stride: int = Field(1, ge=1)
+    start: int = Field(0, ge=0)
+    end: int | None = Field(None, ge=0, description="exclusive end index; null = to the end")
+    resize: float = Field(1.0, gt=0.0, le=4.0, description="scale factor applied before cropping")
+    multiple: int = Field(8, ge=1, le=64, description="crop width/height down to a multiple of this")
+    camera: str = Field("auto", description="KITTI: image_0 | image_2 | auto")
+    calib: str | None = Field(None, description="calibration file for folders, videos and bags")
+    gt: str | None = Field(None, description="ground-truth file given explicitly (TUM format or EuRoC csv)")
+    tum_camera: Literal["auto", "fr1", "fr2", "fr3"] = "auto"
+    topic: str | None = Field(None, description="bag image topic; null = the only image topic")
+    fps: float = Field(30.0, gt=0.0, description="timestamps for sources without them (video, camera)")
+
+
+class FrontendConfig(Section):
+    kind: Literal["classical", "dinovo", "dpvo"] = "classical"
+    weights: str | None = None
+    patches_per_frame: int = Field(100, ge=4, le=2048)
+    patch_size: int = Field(3, ge=1, le=9)
+    selector: Literal["adaptive", "random", "grid"] = "adaptive"
+    selector_cell: int = Field(8, ge=1, le=64, description="n for the n x n cell maxima (pixels at 1/4 res)")
+    optimization_window: int = Field(10, ge=2, le=64)
+    patch_lifetime: int = Field(13, ge=2, le=64)
+    removal_window: int = Field(22, ge=4, le=128)
+    keyframe_index: int = Field(4, ge=2, le=32)
+    keyframe_thresh: float = Field(15.0, ge=0.0)
+    motion_model: Literal["damped_linear", "static"] = "damped_linear"
+    motion_damping: float = Field(0.5, ge=0.0, le=1.0)
+    init_frames: int = Field(8, ge=3, le=64)
+    init_min_flow: float = Field(2.0, ge=0.0)
+    init_iters: int = Field(12, ge=1, le=100)
+    update_iters: int = Field(1, ge=1, le=20, description="update iterations per frame after init")
+    ba_iters: int = Field(2, ge=1, le=20)
+    ba_damping: float = Field(1e-4, gt=0.0)
+    max_residual: float = Field(128.0, gt=0.0)
+    depth_prior: bool = True
+    # classical frontend (Lucas-Kanade)
+    lk_window: int = Field(21, ge=5, le=63)
+    lk_levels: int = Field(3, ge=0, le=6)
+    lk_fb_sigma: float = Field(0.5, gt=0.0, description="forward-backward error (px) at which weight halves")
+    lk_photo_sigma: float = Field(20.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")
+    dtype: Literal["float32", "float64", "bfloat16"] = "float32"
+
+
+class BackendConfig(Section):
+    enabled: bool = True
+    relinearize_threshold: float = Field(0.1, gt=0.0)
+    relinearize_skip: int = Field(10, ge=1)
+    pixel_sigma: float = Field(1.0, gt=0.0, description="sigma (px) of a weight-1 observation")
+    min_weight: float = Field(0.05, ge=0.0, le=1.0, description="edges below this weight are not inserted")
+    robust: Literal["huber", "cauchy", "none"] = "huber"
+    robust_k: float = Field(2.0, gt=0.0)
+    asynchronous: bool = False
+    feedback: bool = True
+
+
+class LoopConfig(Section):
+    proximity: bool = False
+    classical: bool = False
+    proximity_every: int = Field(15, ge=1)
+    proximity_flow_thresh: float = Field(32.0, gt=0.0)
+    min_separation: int = Field(30, ge=1)
+    retrieval_score: float = Field(0.04, ge=0.0, le=1.0)
+    retrieval_separation: int = Field(50, ge=1)
+    temporal_consistency: int = Field(3, ge=1)
+    min_inliers: int = Field(30, ge=3)
+    ransac_iters: int = Field(400, ge=1)
+    ransac_thresh: float = Field(0.1, gt=0.0)
+    vocabulary: str | None = None
+
+
+class OutputConfig(Section):
+    dir: str | None = Field(None, description="default: runs/<sequence name>")
+    save_map: bool = True
+    save_plot: bool = True
+    viewer: bool = False
+
+
+class RuntimeConfig(Section):
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    seed: int = Field(0, ge=0)
+    threads: int = Field(0, ge=0, description="torch/OpenCV threads; 0 = all cores")
+
+
+class TrainConfig(Section):
+    data: list[str] = Field(default_factory=list)
+    steps: int = Field(240_000, ge=1)
+    lr: float = Field(8e-5, gt=0.0)
+    weight_decay: float = Field(1e-6, ge=0.0)
+    grad_clip: float = Field(10.0, gt=0.0)
+    clip_length: int = Field(15, ge=3)
+    update_steps: int = Field(18, ge=1)
+    pose_weight: float = Field(10.0, ge=0.0)
+    flow_weight: float = Field(0.1, ge=0.0)
+    prior_weight_weight: float = Field(10.0, ge=0.0)
+    freeze_prior_head_steps: int = Field(5000, ge=0)
+    structure_only_steps: int = Field(1000, ge=0)
+    checkpoint_every: int = Field(1000, ge=1)
+    out: str = "checkpoints"
+
+
+class Config(Section):
+    data: DataConfig = Field(default_factory=DataConfig)
+    frontend: FrontendConfig = Field(default_factory=FrontendConfig)
+    backend: BackendConfig = Field(default_factory=BackendConfig)
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def preset_path(name_or_path: str | Path) -> Path:
+    """A preset name (`kitti`) or a path to a YAML file."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        return p
+    candidate = CONFIG_DIR / f"{name_or_path}.yaml"
+    if not candidate.is_file():
+        known = ", ".join(sorted(q.stem for q in CONFIG_DIR.glob("*.yaml")))
+        raise ConfigError(f"unknown config preset '{name_or_path}' (known: {known})")
+    return candidate
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    if path in seen:
+        raise ConfigError(f"config 'base' cycle through {path}")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of sections")
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    parent = _read_yaml(preset_path(base), seen + (path,))
+    return _deep_merge(parent, raw)
+
+
+def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`frontend.patches_per_frame=96` -> (['frontend', 'patches_per_frame'], 96)."""
+    if "=" not in text:
+        raise ConfigError(f"override '{text}' must look like section.key=value")
+    key, _, value = text.partition("=")
+    parts = [p for p in key.strip().split(".") if p]
+    if len(parts) < 2:
+        raise ConfigError(f"override key '{key}' must name a section and a key (e.g. frontend.kind)")
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else None
+    except yaml.YAMLError:
+        parsed = value
+    return parts, parsed
+
+
+def _apply_override(tree: dict[str, Any], parts: list[str], value: Any) -> None:
+    node = tree
+    for p in parts[:-1]:
+        child = node.setdefault(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"config key '{'.'.join(parts)}': '{p}' is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def _format_validation(exc: ValidationError) -> str:
+    lines = []
+    for err in exc.errors():
+        key = ".".join(str(x) for x in err["loc"])
+        if err["type"] == "extra_forbidden":
+            lines.append(f"unknown config key '{key}'")
+        else:
+            lines.append(f"config key '{key}': {err['msg']} (got {err.get('input')!r})")
+    return "; ".join(lines)
+
+
+def load_config(preset: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load a preset (default: `default`), apply dotted overrides, validate."""
+    tree = _read_yaml(preset_path(preset or "default"))
+    for text in overrides or []:
+        parts, value = parse_override(text)
+        _apply_override(tree, parts, value)
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation(exc)) from None
+
+
+def save_config(cfg: Config, path: Path) -> None:
+    path.write_text(cfg.to_yaml())
