@@ -1,0 +1,140 @@
+"""The `dinovo` command line (thin: every command calls one function of the package)."""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from .errors import DinovoError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="dinovo-slam: monocular deep visual SLAM (DINO-VO frontend, GTSAM iSAM2 backend).")
+console = Console(stderr=True)
+
+ConfigOpt = Annotated[Optional[str], typer.Option("--config", "-c", help="preset name (configs/) or YAML file")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", "-s", help="override, e.g. frontend.patches_per_frame=96")]
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("dinovo_slam").setLevel(logging.INFO)
+    logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every metric table at INFO
+
+
+def _print_run_summary(result) -> None:
+    m = result.metrics
+    line = f"run folder: {result.run_dir}\nframes: {m.get('frames')}  fps: {m.get('fps', 0):.2f}"
+    if "ate_rmse_m" in m:
+        line += f"\nATE RMSE: {m['ate_rmse_m']:.6f} m  (Sim(3); path {m['path_length_m']:.2f} m, " \
+                f"{m['ate_percent_of_path']:.3f}%)"
+    if not m.get("initialized", True):
+        line += "\nthe frontend could not initialise (too little motion or texture)"
+    typer.echo(line)
+
+
+@app.command()
+def run(
+    data: Annotated[Path, typer.Argument(help="dataset folder, image folder with calib.txt, video or bag")],
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output root (default runs/<sequence>)")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", help="frontend weights (frontend.weights)")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+) -> None:
+    """SLAM on a sequence; writes a run folder with trajectories, metrics, map and plot."""
+    from .config import load_config
+    from .pipeline import Pipeline
+
+    _setup_logging(verbose)
+    overrides = list(set_ or [])
+    if weights is not None:
+        overrides.append(f"frontend.weights={weights}")
+    cfg = load_config(config, overrides)
+    result = Pipeline(cfg, data, out).run()
+    _print_run_summary(result)
+    if result.status == "interrupted":
+        raise typer.Exit(130)
+
+
+@app.command("eval")
+def eval_(
+    estimate: Annotated[Path, typer.Argument(help="estimated trajectory (TUM or KITTI)")],
+    ground_truth: Annotated[Path, typer.Argument(help="ground truth (TUM or KITTI)")],
+    gt_times: Annotated[Optional[Path], typer.Option("--gt-times", help="times file for a KITTI ground truth")] = None,
+    est_times: Annotated[Optional[Path], typer.Option("--est-times", help="times file for a KITTI estimate")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
+    out_dir: Annotated[Optional[Path], typer.Option("--out", help="where the JSON and PNG go")] = None,
+) -> None:
+    """ATE (Sim(3) aligned, as the paper) and RPE of an estimate against ground truth."""
+    from .evaluation import eval_command
+
+    code = eval_command(estimate, ground_truth, gt_times=gt_times, est_times=est_times, json_out=json_out,
+                        out_dir=out_dir)
+    raise typer.Exit(code)
+
+
+@app.command()
+def synth(
+    world: Annotated[str, typer.Argument(help="driving_loop | indoor_sweep | aliasing")],
+    out_dir: Annotated[Path, typer.Argument(help="where the sequence is written (KITTI layout)")],
+    frames: Annotated[Optional[int], typer.Option("--frames", "-n", min=2)] = None,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+) -> None:
+    """Render a synthetic world with ground-truth poses and depth."""
+    from .progress import ProgressCallback
+    from .synth import render_world
+
+    bar = ProgressCallback(f"rendering {world}")
+    try:
+        seq = render_world(world, out_dir, frames=frames, seed=seed, progress=bar)
+    except ValueError as exc:
+        raise DinovoError(str(exc)) from None
+    finally:
+        bar.close()
+    typer.echo(f"wrote {seq}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output root")] = Path("runs/demo"),
+    frames: Annotated[int, typer.Option("--frames", "-n", min=50, help="frames of the driving loop")] = 600,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+) -> None:
+    """The embedded default end to end: render the synthetic driving loop, run SLAM, evaluate."""
+    from .demo import run_demo
+
+    _setup_logging(False)
+    summary = run_demo(out, frames=frames, seed=seed)
+    typer.echo(json.dumps(summary, indent=2))
+
+
+def main() -> None:
+    """Console entry point: package errors print one clear line and exit 2."""
+    try:
+        code = app(standalone_mode=False)
+        sys.exit(code or 0)
+    except DinovoError as exc:
+        console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        sys.exit(2)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        console.print("interrupted")
+        sys.exit(130)
+    except Exception as exc:  # click usage errors and the like
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        raise
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""The SLAM pipeline: reader -> frontend -> backend (-> loop) -> outputs. `run()` is a list of steps.
+
+Whatever happens (Ctrl-C, an error in the middle), the run folder receives the trajectory so far, the
+effective config, the metrics and the log.
+"""
+from __future__ import annotations
+
+import logging
+import random
+import resource
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Config, save_config
+from .data import open_sequence
+from .progress import track
+from .run_folder import attach_log_file, create_run_folder, write_json
+from .trajectory import Trajectory, write_kitti, write_tum
+from .types import FactorBatch, Frame
+
+log = logging.getLogger("dinovo_slam.pipeline")
+
+
+def resolve_device(name: str) -> str:
+    """`auto` becomes cuda when a GPU is usable, else cpu (torch imported here, never at package import)."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("runtime.device=cuda but no CUDA device is available (use runtime.device=cpu)")
+    return name
+
+
+def seed_everything(seed: int, threads: int) -> None:
+    import cv2
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    if threads > 0:
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    metrics: dict[str, Any]
+    trajectory: Trajectory | None
+    status: str = "ok"  # ok | interrupted | failed
+    error: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Pipeline:
+    def __init__(self, cfg: Config, data: str | Path, out: str | Path | None = None,
+                 show_progress: bool | None = None) -> None:
+        self.cfg = cfg
+        self.data = Path(data)
+        self.out = out
+        self.show_progress = show_progress
+
+    # ----------------------------------------------------------------------------------------------
+    def run(self) -> RunResult:
+        cfg = self.cfg
+        self.sequence = open_sequence(self.data, cfg.data)
+        self.run_dir = create_run_folder(self.out or cfg.output.dir or Path("runs") / self.sequence.name)
+        self._log_handler = attach_log_file(self.run_dir)
+        logging.getLogger("evo").setLevel(logging.WARNING)
+        save_config(cfg, self.run_dir / "config.yaml")
+        log.info("run folder %s; reading %s", self.run_dir, self.data)
+        seed_everything(cfg.runtime.seed, cfg.runtime.threads)
+        self.device = resolve_device(cfg.runtime.device)
+        self.frontend = self._build_frontend()
+        self.backend = self._build_backend()
+        self.timestamps: dict[int, float] = {}
+        self.gt: dict[int, np.ndarray] = {}
+        self.status, self.error = "ok", None
+        self.t_start = time.perf_counter()
+        try:
+            self._process_frames()
+            self._hand_over(self.frontend.finish())
+        except KeyboardInterrupt:
+            self.status = "interrupted"
+            log.warning("interrupted: writing what was computed so far")
+        except Exception as exc:  # noqa: BLE001 - written to the run folder, then re-raised
+            self.status, self.error = "failed", f"{type(exc).__name__}: {exc}"
+            log.exception("run failed; writing what was computed so far")
+        finally:
+            result = self._write_outputs()
+            self._close()
+        if self.status == "failed":
+            raise RuntimeError(f"run failed ({self.error}); partial results in {self.run_dir}")
+        return result
+
+    # --- steps ---------------------------------------------------------------------------------------
+    def _build_frontend(self):
+        from .frontend import build_frontend
+
+        return build_frontend(self.cfg.frontend, self.sequence.intrinsics, self.device, self.cfg.runtime.seed)
+
+    def _build_backend(self):
+        if not self.cfg.backend.enabled:
+            return None
+        from .backend import IsamBackend
+
+        return IsamBackend(self.cfg.backend, self.sequence.intrinsics)
+
+    def _process_frames(self) -> None:
+        try:
+            total: int | None = len(self.sequence)
+        except TypeError:  # a live camera has no length
+            total = None
+        for frame in track(self.sequence, total, "tracking", self.show_progress):
+            self._process(frame)
+
+    def _process(self, frame: Frame) -> None:
+        self.timestamps[frame.index] = frame.timestamp
+        if frame.pose_wc is not None:
+            self.gt[frame.index] = frame.pose_wc
+        self._hand_over(self.frontend.track(frame))
+
+    def _hand_over(self, batch: FactorBatch) -> None:
+        if self.backend is None or batch.num_edges == 0:
+            return
+        self.backend.add(batch)
+
+    # --- outputs -------------------------------------------------------------------------------------
+    def _final_keyframe_poses(self) -> dict[int, np.ndarray] | None:
+        if self.backend is None:
+            return None
+        try:
+            self.backend.flush()
+            return {f: self.backend.pose_wc(f) for f in self.backend.frame_ids()}
+        except Exception as exc:  # noqa: BLE001 - fall back to the frontend's own estimate
+            log.error("backend estimate unavailable (%s); using the frontend's poses", exc)
+            return None
+
+    def _trajectory(self) -> Trajectory | None:
+        poses = self.frontend.trajectory_wc(self._final_keyframe_poses())
+        if not poses:
+            return None
+        ids = sorted(poses)
+        return Trajectory(np.array([self.timestamps[i] for i in ids]), np.stack([poses[i] for i in ids]))
+
+    def _write_outputs(self) -> RunResult:
+        wall = time.perf_counter() - self.t_start
+        metrics: dict[str, Any] = {"status": self.status, "frames": len(self.timestamps), "wall_s": wall,
+                                   "fps": len(self.timestamps) / wall if wall > 0 else 0.0,
+                                   "peak_rss_mb": peak_rss_mb(), "device": self.device,
+                                   "frontend": self.cfg.frontend.kind}
+        if self.error:
+            metrics["error"] = self.error
+        traj = None
+        try:
+            traj = self._trajectory()
+            fstats = self.frontend.stats()
+            metrics["initialized"] = bool(fstats.get("initialized", True))
+            metrics["keyframes"] = len(self.frontend.keyframe_poses_wc())
+            metrics["frontend_stats"] = fstats
+            if self.backend is not None:
+                metrics["backend_stats"] = self.backend.stats()
+            if not metrics["initialized"]:
+                log.warning("the frontend could not initialise (too little motion or texture): "
+                            "every frame keeps the first pose")
+            if traj is not None:
+                write_tum(self.run_dir / "trajectory_tum.txt", traj)
+                write_kitti(self.run_dir / "trajectory_kitti.txt", traj)
+                metrics.update(self._evaluate(traj))
+            if self.cfg.output.save_map:
+                self._write_map()
+        except Exception as exc:  # noqa: BLE001 - metrics.json must still be written
+            log.exception("writing outputs failed")
+            metrics["output_error"] = f"{type(exc).__name__}: {exc}"
+        write_json(self.run_dir / "metrics.json", metrics)
+        return RunResult(self.run_dir, metrics, traj, self.status, self.error)
+
+    def _evaluate(self, traj: Trajectory) -> dict[str, Any]:
+        ids = [i for i in sorted(self.timestamps) if i in self.gt]
+        if len(ids) < 3:
+            return {}
+        from .evaluation import evaluate
+        from .plotting import plot_trajectories
+
+        gt = Trajectory(np.array([self.timestamps[i] for i in ids]), np.stack([self.gt[i] for i in ids]))
+        m = evaluate(traj, gt)
+        out = {"ate_rmse_m": m.ate_rmse_m, "path_length_m": m.path_length_m,
+               "ate_percent_of_path": m.ate_percent_of_path, "rpe_trans_rmse_m": m.rpe_trans_rmse_m,
+               "rpe_rot_rmse_deg": m.rpe_rot_rmse_deg, "sim3_scale": m.scale, "gt_poses": len(ids),
+               "loop_closures": []}
+        log.info("ATE RMSE (Sim(3)): %.4f m over %.1f m of path", m.ate_rmse_m, m.path_length_m)
+        if self.cfg.output.save_plot:
+            plot_trajectories(self.run_dir / "trajectory.png", gt, traj, title=self.sequence.name, metrics=m)
+        return out
+
+    def _write_map(self) -> None:
+        if self.backend is None:
+            return
+        est = self.backend.estimate()
+        if est.points_w.shape[0] == 0:
+            return
+        from .map_io import write_ply
+
+        write_ply(self.run_dir / "map.ply", est.points_w, est.point_rgb)
+
+    def _close(self) -> None:
+        if self.backend is not None:
+            try:
+                self.backend.close()
+            except Exception:  # noqa: BLE001
+                log.exception("closing the backend")
+        logging.getLogger("dinovo_slam").removeHandler(self._log_handler)
+        self._log_handler.close()

@@ -1,0 +1,396 @@
+"""The weight-free classical frontend: the patch graph and window of DPVO, with Lucas-Kanade flow.
+
+Each new frame: predict its pose (damped-linear motion), track every live patch from the previous
+keyframe with pyramidal LK started at the patch's current reprojection (edge target = LK result, weight
+from forward-backward consistency and photometric error), choose new patches with the paper's selector
+on an image-structure prior map, run window bundle adjustment, drop a redundant keyframe, and freeze the
+patches whose host left the removal window (they go to the backend).
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import cv2
+import numpy as np
+import torch
+
+from dinovo_slam.config import FrontendConfig
+from dinovo_slam.types import FactorBatch, Frame, Intrinsics
+
+from .ba import bundle_adjust
+from .geometry_np import damped_linear_motion, inv_pose, project_patches
+from .lk import LKParams, PyramidCache, track_points
+from .patch_graph import PatchGraph
+from .selector import select_patches
+from .structure import structure_prior
+
+log = logging.getLogger("dinovo_slam.frontend")
+
+MIN_INIT_TRACKS = 20  # essential-matrix initialisation needs this many tracked patches (and inliers)
+MIN_INIT_PARALLAX_PX = 6.0  # median flow between the first and last init keyframe
+ESSENTIAL_PX = 1.0  # RANSAC inlier threshold of the essential matrix
+HUBER_PX = 2.5
+INIT_PATCH_FACTOR = 3  # keyframes before initialisation get this many times more patches: the two-view
+#                        geometry rests on the tracks of the first keyframe alone  # robust reweighting of window BA residuals
+
+
+class ClassicalFrontend:
+    def __init__(self, cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "cpu", seed: int = 0) -> None:
+        self.cfg = cfg
+        self.K = intrinsics.as_array()
+        self.device = torch.device(device)
+        self.dtype = torch.float64  # BA in double: the classical graph is small and float32 loses depth precision
+        self.graph = PatchGraph()
+        self.lk = PyramidCache(LKParams(window=cfg.lk_window, levels=cfg.lk_levels, fb_sigma=cfg.lk_fb_sigma,
+                                        photo_sigma=cfg.lk_photo_sigma))
+        self.generator = torch.Generator().manual_seed(seed)
+        self.initialized = False
+        self.image_size: tuple[int, int] | None = None
+        self.nonkey: dict[int, tuple[int, np.ndarray]] = {}  # frame -> (reference frame, T_frame_cw @ T_ref_wc)
+        self.order: list[int] = []  # every frame id tracked, in order
+        self.timings: dict[str, float] = {"lk": 0.0, "select": 0.0, "ba": 0.0, "total": 0.0}
+        self.lost_frames = 0
+        self.last_tracked = 0
+
+    # ------------------------------------------------------------------------------------------------
+    def track(self, frame: Frame) -> FactorBatch:
+        t0 = time.perf_counter()
+        gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY) if frame.image.ndim == 3 else frame.image
+        if self.image_size is None:
+            self.image_size = (gray.shape[1], gray.shape[0])
+        elif (gray.shape[1], gray.shape[0]) != self.image_size:
+            raise ValueError(f"frame {frame.index} ({frame.name}): size {gray.shape[::-1]} differs from the "
+                             f"sequence's {self.image_size}")
+        fid = frame.index
+        self.order.append(fid)
+        self.lk.add(fid, gray)
+        if not self.graph.keyframes:
+            self._start_keyframe(fid, np.eye(4), frame.image, gray)
+            return FactorBatch.empty()
+        if not self.initialized:
+            self._track_initialising(fid, frame.image, gray)
+            batch = FactorBatch.empty()
+        else:
+            batch = self._track_initialised(fid, frame.image, gray)
+        self.timings["total"] += time.perf_counter() - t0
+        return batch
+
+    # --- initialisation ------------------------------------------------------------------------------
+    def _start_keyframe(self, fid: int, pose_cw: np.ndarray, rgb: np.ndarray, gray: np.ndarray,
+                        invd: float = 1.0) -> None:
+        self.graph.add_keyframe(fid, pose_cw)
+        self._add_patches(fid, rgb, gray, invd)
+
+    def _track_initialising(self, fid: int, rgb: np.ndarray, gray: np.ndarray) -> None:
+        prev = self.graph.keyframes[-1]
+        ids, res = self._track_live(prev, fid, self.graph.pose_cw[prev], use_reprojection=False)
+        flow = np.linalg.norm(res.xy[res.ok] - self.graph.p_last_xy[self.graph.rows(ids[res.ok])], axis=1)
+        if flow.size == 0 or np.median(flow) < self.cfg.init_min_flow:
+            # too little motion: not a keyframe; keep tracking from the previous one
+            self.nonkey[fid] = (prev, np.eye(4))
+            self.lk.drop(fid)
+            return
+        self._commit_tracks(ids, res, fid)
+        self._start_keyframe(fid, self.graph.pose_cw[prev], rgb, gray)
+        if len(self.graph.keyframes) >= self.cfg.init_frames:
+            self._try_initialise()
+
+    def _try_initialise(self) -> None:
+        g = self.graph
+        f0, fl = g.keyframes[0], g.keyframes[-1]
+        sel = (g.e_frame == fl) & np.isin(g.e_patch, g.p_id[g.p_host == f0])
+        ids = g.e_patch[sel]
+        pts0, ptsl = g.p_xy[g.rows(ids)], g.e_xy[sel]
+        parallax = np.median(np.linalg.norm(ptsl - pts0, axis=1)) if len(ids) else 0.0
+        ok = False
+        if len(ids) >= MIN_INIT_TRACKS and parallax >= MIN_INIT_PARALLAX_PX:
+            ok = self._initialise_two_view(f0, fl, ids, pts0, ptsl)
+        if ok:
+            self.initialized = True
+            log.info("initialised at frame %d from keyframes %d..%d (%d tracks, parallax %.1f px)",
+                     fl, f0, fl, len(ids), parallax)
+            return
+        # not enough parallax or tracks: slide the init window by demoting its oldest keyframe
+        self._demote_oldest()
+
+    def _demote_oldest(self) -> None:
+        g = self.graph
+        f0 = g.keyframes[0]
+        ref = g.keyframes[1]
+        g.remove_keyframe(f0)
+        self.nonkey[f0] = (ref, np.eye(4))
+        self.lk.drop(f0)
+
+    def _initialise_two_view(self, f0: int, fl: int, ids: np.ndarray, pts0: np.ndarray, ptsl: np.ndarray) -> bool:
+        g = self.graph
+        Kmat = np.array([[self.K[0], 0, self.K[2]], [0, self.K[1], self.K[3]], [0, 0, 1]])
+        E, mask = cv2.findEssentialMat(pts0, ptsl, Kmat, method=cv2.RANSAC, prob=0.999, threshold=ESSENTIAL_PX)
+        if E is None or E.shape != (3, 3):
+            return False
+        n_in, R, t, mask2 = cv2.recoverPose(E, pts0, ptsl, Kmat, mask=mask.copy())
+        log.debug("two-view %d-%d: %d tracks, %d essential inliers, %d in front", f0, fl, len(ids),
+                  int(mask.sum()), n_in)
+        if n_in < MIN_INIT_TRACKS:
+            return False
+        T_l = np.eye(4)
+        T_l[:3, :3], T_l[:3, 3] = R, t.reshape(3)
+        # triangulate the first keyframe's patches
+        P0 = Kmat @ np.eye(4)[:3]
+        P1 = Kmat @ T_l[:3]
+        X = cv2.triangulatePoints(P0, P1, pts0.T, ptsl.T)
+        X = (X[:3] / X[3]).T
+        good = (mask2.reshape(-1) > 0) & (X[:, 2] > 0)
+        z1 = (X @ R.T + t.reshape(1, 3))[:, 2]
+        good &= z1 > 0
+        if good.sum() < MIN_INIT_TRACKS:
+            return False
+        rows = g.rows(ids[good])
+        g.p_invd[rows] = 1.0 / X[good, 2]
+        # intermediate keyframes by PnP on the triangulated patches
+        obj = X[good]
+        g.pose_cw[fl] = T_l
+        for f in g.keyframes[1:-1]:
+            esel = (g.e_frame == f) & np.isin(g.e_patch, ids[good])
+            pose = None
+            if esel.sum() >= 6:
+                e_rows = np.searchsorted(ids[good], g.e_patch[esel])
+                okp, rvec, tvec, _ = cv2.solvePnPRansac(obj[e_rows], g.e_xy[esel], Kmat, None,
+                                                       reprojectionError=2.0, iterationsCount=100)
+                if okp:
+                    pose = np.eye(4)
+                    pose[:3, :3], pose[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+            g.pose_cw[f] = pose if pose is not None else T_l  # BA below refines a fallback
+        # other patches: median inverse depth of the triangulated ones
+        med = float(np.median(g.p_invd[rows]))
+        others = ~np.isin(g.p_id, ids[good]) & (g.p_host != f0)
+        g.p_invd[others] = med
+        unknown_f0 = (g.p_host == f0) & ~np.isin(g.p_id, ids[good])
+        g.p_invd[unknown_f0] = med
+        # bundle adjustment: the first two views fix gauge and scale, then everything but the first is free
+        self._window_ba(iterations=self.cfg.init_iters, fixed={f0, fl})
+        self._window_ba(iterations=self.cfg.init_iters, fixed={f0})
+        return True
+
+    # --- steady state --------------------------------------------------------------------------------
+    def _track_initialised(self, fid: int, rgb: np.ndarray, gray: np.ndarray) -> FactorBatch:
+        g = self.graph
+        kf = g.keyframes
+        prev = kf[-1]
+        if len(kf) >= 2:
+            guess = damped_linear_motion(g.pose_cw[kf[-1]], g.pose_cw[kf[-2]], self.cfg.motion_damping)
+        else:
+            guess = g.pose_cw[prev].copy()
+        ids, res = self._track_live(prev, fid, guess, use_reprojection=True)
+        self.last_tracked = int(res.ok.sum())
+        self._commit_tracks(ids, res, fid)
+        recent = [f for f in kf[-3:]]
+        invd = self._median_inverse_depth(recent)
+        self._start_keyframe(fid, guess, rgb, gray, invd)
+        if self.last_tracked < 8:
+            self.lost_frames += 1
+            log.warning("frame %d: only %d patches tracked; keeping the motion-model pose", fid, self.last_tracked)
+        else:
+            for _ in range(self.cfg.update_iters):
+                self._window_ba(iterations=self.cfg.ba_iters)
+        self._keyframe_removal()
+        return self._freeze_old()
+
+    def _median_inverse_depth(self, frames: list[int]) -> float:
+        g = self.graph
+        sel = np.isin(g.p_host, frames)
+        return float(np.median(g.p_invd[sel])) if sel.any() else 1.0
+
+    def _track_live(self, prev: int, fid: int, pose_guess_cw: np.ndarray, use_reprojection: bool):
+        """LK from each live patch's latest observation (in `prev`) into frame `fid`."""
+        t0 = time.perf_counter()
+        g = self.graph
+        npos = len(g.keyframes)
+        age_of = {f: npos - i for i, f in enumerate(g.keyframes)}
+        host_pos = np.array([age_of.get(int(h), 10**6) for h in g.p_host], dtype=np.int64)
+        live = g.p_alive & (g.p_last_frame == prev) & (host_pos <= self.cfg.patch_lifetime)
+        ids = g.p_id[live]
+        start = g.p_last_xy[live]
+        guess = None
+        if use_reprojection and ids.size:
+            guess = start.copy()
+            hosts = g.p_host[live]
+            for h in np.unique(hosts):
+                m = hosts == h
+                uv, z = project_patches(g.pose_cw[int(h)], pose_guess_cw, g.p_xy[live][m], g.p_invd[live][m], self.K)
+                okm = (z > 0) & np.isfinite(uv).all(axis=1)
+                sub = guess[m]
+                sub[okm] = uv[okm]
+                guess[m] = sub
+        res = track_points(self.lk, prev, fid, start, guess, self.image_size)
+        # patches not tracked this time are finished
+        g.p_alive[g.rows(ids[~res.ok])] = False
+        self.timings["lk"] += time.perf_counter() - t0
+        return ids, res
+
+    def _commit_tracks(self, ids: np.ndarray, res, fid: int) -> None:
+        g = self.graph
+        ok = res.ok
+        if not ok.any():
+            return
+        g.add_edges(ids[ok], fid, res.xy[ok], res.weight[ok])
+        rows = g.rows(ids[ok])
+        g.p_last_frame[rows] = fid
+        g.p_last_xy[rows] = res.xy[ok]
+
+    def _add_patches(self, fid: int, rgb: np.ndarray, gray: np.ndarray, invd: float) -> None:
+        t0 = time.perf_counter()
+        border = self.cfg.lk_window // 2 + 2
+        prior = torch.from_numpy(structure_prior(gray, stride=4, border=border))
+        num = self.cfg.patches_per_frame * (1 if self.initialized else INIT_PATCH_FACTOR)
+        xy = select_patches(prior, num, self.cfg.selector_cell, mode=self.cfg.selector,
+                            stride=4, valid=prior > 0 if self.cfg.selector != "adaptive" else None,
+                            generator=self.generator).numpy().astype(np.float64)
+        if xy.shape[0]:
+            xi = np.clip(np.round(xy).astype(int), 0, [gray.shape[1] - 1, gray.shape[0] - 1])
+            colour = rgb[xi[:, 1], xi[:, 0]] if rgb.ndim == 3 else np.repeat(gray[xi[:, 1], xi[:, 0], None], 3, 1)
+            self.graph.add_patches(fid, xy, np.full(len(xy), invd), colour)
+        self.timings["select"] += time.perf_counter() - t0
+
+    # --- window bundle adjustment ------------------------------------------------------------------------
+    def _window_ba(self, iterations: int, fixed: set[int] | None = None) -> None:
+        t0 = time.perf_counter()
+        g = self.graph
+        kf = g.keyframes
+        if len(kf) < 2 or g.e_patch.size == 0:
+            return
+        if fixed is None:  # steady state: the last `optimization_window` keyframes move, older ones anchor
+            free_set = set(kf[-self.cfg.optimization_window:]) - {kf[0]}
+        else:
+            free_set = set(kf) - fixed
+        index = {f: i for i, f in enumerate(kf)}
+        rows = g.rows(g.e_patch)
+        hosts = g.p_host[rows]
+        e_valid = np.array([f in index for f in g.e_frame]) & np.array([h in index for h in hosts])
+        involved = e_valid & (np.isin(g.e_frame, list(free_set)) | np.isin(hosts, list(free_set)))
+        if not involved.any():
+            return
+        patch_rows, kk = np.unique(rows[involved], return_inverse=True)
+        ii = np.array([index[h] for h in hosts[involved]])
+        jj = np.array([index[f] for f in g.e_frame[involved]])
+        dev, dt = self.device, self.dtype
+        poses = torch.as_tensor(np.stack([g.pose_cw[f] for f in kf]), dtype=dt, device=dev)
+        xy = torch.as_tensor(g.p_xy[patch_rows], dtype=dt, device=dev)
+        invd = torch.as_tensor(g.p_invd[patch_rows], dtype=dt, device=dev)
+        target = torch.as_tensor(g.e_xy[involved], dtype=dt, device=dev)
+        weight = torch.as_tensor(g.e_w[involved], dtype=dt, device=dev)
+        K = torch.as_tensor(self.K, dtype=dt, device=dev)
+        fixed_mask = torch.tensor([f not in free_set for f in kf], device=dev)
+        ii_t, jj_t, kk_t = (torch.as_tensor(a, device=dev) for a in (ii, jj, kk))
+        with torch.no_grad():
+            for _ in range(max(1, iterations // 2)):
+                # robust reweighting from the current residuals (Huber), then Gauss-Newton steps
+                w_eff = self._huber_weights(poses, xy, invd, K, ii_t, jj_t, kk_t, target, weight)
+                poses, invd = bundle_adjust(poses, xy, invd, K, ii_t, jj_t, kk_t, target, w_eff, fixed_mask,
+                                            iterations=min(2, iterations), damping=self.cfg.ba_damping,
+                                            max_residual=self.cfg.max_residual)
+        poses_np = poses.cpu().numpy()
+        for f, i in index.items():
+            g.pose_cw[f] = poses_np[i]
+        g.p_invd[patch_rows] = invd.cpu().numpy()
+        self.timings["ba"] += time.perf_counter() - t0
+
+    @staticmethod
+    def _huber_weights(poses, xy, invd, K, ii, jj, kk, target, weight):
+        from .projective import transform_and_project, unproject_patches
+
+        P = unproject_patches(xy, invd, K)
+        coords, z, valid = transform_and_project(poses, P, K, ii, jj, kk)[:3]
+        r = torch.linalg.norm(target - coords, dim=-1)
+        scale = torch.where(r > HUBER_PX, HUBER_PX / r.clamp(min=1e-9), torch.ones_like(r))
+        return weight * scale[:, None] * valid[:, None].to(weight.dtype)
+
+    # --- keyframes and freezing ----------------------------------------------------------------------
+    def _motion_magnitude(self, i: int, j: int) -> float:
+        g = self.graph
+        sel = g.p_host == i
+        if not sel.any():
+            return float("inf")
+        uv, z = project_patches(g.pose_cw[i], g.pose_cw[j], g.p_xy[sel], g.p_invd[sel], self.K)
+        ok = z > 0
+        return float(np.linalg.norm(uv[ok] - g.p_xy[sel][ok], axis=1).mean()) if ok.any() else float("inf")
+
+    def _keyframe_removal(self) -> None:
+        g = self.graph
+        kf = g.keyframes
+        k = len(kf) - self.cfg.keyframe_index
+        if k < 1 or k + 1 >= len(kf):
+            return
+        a, b, c = kf[k - 1], kf[k], kf[k + 1]
+        flow = 0.5 * (self._motion_magnitude(a, c) + self._motion_magnitude(c, a))
+        if flow < self.cfg.keyframe_thresh:
+            self.nonkey[b] = (a, g.pose_cw[b] @ inv_pose(g.pose_cw[a]))
+            g.remove_keyframe(b)
+            self.lk.drop(b)
+
+    def _freeze_old(self) -> FactorBatch:
+        g = self.graph
+        kf = g.keyframes
+        old = kf[: max(0, len(kf) - self.cfg.removal_window)]
+        hosts = [h for h in old if (g.p_host == h).any()]
+        batch = g.freeze_hosts(hosts, self._all_poses_wc()) if hosts else FactorBatch.empty()
+        g.retire_unused(keep_last=self.cfg.removal_window)
+        self.lk.keep_only({kf[-1]})  # the next frame is tracked from the newest keyframe only
+        return batch
+
+    def finish(self) -> FactorBatch:
+        g = self.graph
+        if not self.initialized:
+            return FactorBatch.empty()
+        hosts = sorted(set(int(h) for h in g.p_host))
+        return g.freeze_hosts(hosts, self._all_poses_wc()) if hosts else FactorBatch.empty()
+
+    # --- outputs -------------------------------------------------------------------------------------
+    def _all_poses_wc(self) -> dict[int, np.ndarray]:
+        out = {f: inv_pose(T) for f, T in self.graph.retired_cw.items()}
+        out.update({f: inv_pose(T) for f, T in self.graph.pose_cw.items()})
+        return out
+
+    def keyframe_poses_wc(self) -> dict[int, np.ndarray]:
+        return self._all_poses_wc()
+
+    def trajectory_wc(self, keyframe_poses_wc: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        key = self._all_poses_wc()
+        if keyframe_poses_wc:
+            key.update({f: T for f, T in keyframe_poses_wc.items() if f in key})
+        out: dict[int, np.ndarray] = {}
+
+        def resolve(f: int, depth: int = 0) -> np.ndarray:
+            if f in out:
+                return out[f]
+            if f in key:
+                out[f] = key[f]
+            elif f in self.nonkey and depth < 10_000:
+                ref, rel_cw = self.nonkey[f]
+                out[f] = inv_pose(rel_cw @ inv_pose(resolve(ref, depth + 1)))
+            else:
+                out[f] = np.eye(4)
+            return out[f]
+
+        for f in self.order:
+            resolve(f)
+        return {f: out[f] for f in self.order}
+
+    def apply_correction(self, poses_wc: dict[int, np.ndarray]) -> None:
+        """Set live keyframes known to `poses_wc`; move the others rigidly with the newest corrected one."""
+        g = self.graph
+        common = [f for f in g.keyframes if f in poses_wc]
+        if not common:
+            return
+        anchor = common[-1]
+        correction = poses_wc[anchor] @ g.pose_cw[anchor]  # T_wc_new @ T_cw_old
+        for f in g.keyframes:
+            if f in poses_wc:
+                g.pose_cw[f] = inv_pose(poses_wc[f])
+            else:
+                g.pose_cw[f] = inv_pose(correction @ inv_pose(g.pose_cw[f]))
+
+    def stats(self) -> dict[str, float]:
+        return {**{f"{k}_s": v for k, v in self.timings.items()}, "keyframes_live": len(self.graph.keyframes),
+                "patches_live": int(self.graph.p_id.size), "edges_live": int(self.graph.e_patch.size),
+                "lost_frames": self.lost_frames, "initialized": self.initialized}

@@ -1,0 +1,35 @@
+"""The interface every frontend offers the pipeline (DPVO's streaming `track(frame)` then `finish()`)."""
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from dinovo_slam.types import FactorBatch, Frame
+
+
+class Frontend(Protocol):
+    initialized: bool
+
+    def track(self, frame: Frame) -> FactorBatch:
+        """Consume one frame; return the edges frozen by it (often empty)."""
+        ...
+
+    def finish(self) -> FactorBatch:
+        """Freeze and return every remaining edge; the frontend takes no more frames."""
+        ...
+
+    def keyframe_poses_wc(self) -> dict[int, np.ndarray]:
+        """The frontend's current estimate (T_wc) of every keyframe it has seen, by frame index."""
+        ...
+
+    def trajectory_wc(self, keyframe_poses_wc: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+        """A pose (T_wc) for every frame tracked so far; keyframe poses may be given (e.g. the backend's)."""
+        ...
+
+    def apply_correction(self, poses_wc: dict[int, np.ndarray]) -> None:
+        """Move the window to better estimates (after a backend or loop correction)."""
+        ...
+
+    def stats(self) -> dict[str, float]:
+        ...

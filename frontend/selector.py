@@ -1,0 +1,75 @@
+"""The adaptive patch selector of DINO-VO (cell maxima of a prior weight map, top N), shared by every frontend.
+
+Coordinates returned are pixels of the full-resolution image: the map is at 1/`stride` resolution and a
+map cell (u, v) covers image pixels [stride*u, stride*(u+1)), so its centre is stride*u + (stride-1)/2.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+
+SelectorMode = Literal["adaptive", "random", "grid"]
+
+
+def cell_maxima(prior: torch.Tensor, cell: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each n x n cell's maximum of `prior` (h, w): (scores (C,), flat indices into the map (C,)).
+
+    Cells at the right/bottom border that do not fit whole are padded with -inf, so every map pixel
+    belongs to exactly one cell.
+    """
+    h, w = prior.shape
+    ph, pw = (-h) % cell, (-w) % cell
+    padded = F.pad(prior[None, None], (0, pw, 0, ph), value=float("-inf"))
+    scores, idx = F.max_pool2d(padded, cell, stride=cell, return_indices=True)
+    scores, idx = scores.flatten(), idx.flatten()
+    # max_pool2d's indices address the padded map: convert to (row, col) of the unpadded one
+    row, col = idx // (w + pw), idx % (w + pw)
+    return scores, row * w + col
+
+
+def select_patches(
+    prior: torch.Tensor,
+    num: int,
+    cell: int,
+    mode: SelectorMode = "adaptive",
+    stride: int = 4,
+    valid: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Pick up to `num` patch centres (num, 2) as (x, y) full-resolution pixels, best first.
+
+    adaptive (inference): W' = prior * [valid]; cell maxima; sorted; top `num` with a positive score.
+    grid (training): one uniformly random pixel in each cell of the valid map, `num` cells drawn at random.
+    random (DPVO): uniformly random valid pixels.
+    """
+    h, w = prior.shape
+    mask = torch.ones_like(prior, dtype=torch.bool) if valid is None else valid.bool()
+    if mode == "adaptive":
+        weighted = torch.where(mask, prior, torch.zeros_like(prior))
+        scores, flat = cell_maxima(weighted, cell)
+        keep = scores > 0
+        scores, flat = scores[keep], flat[keep]
+        order = torch.argsort(scores, descending=True, stable=True)[:num]
+        flat = flat[order]
+    elif mode == "random":
+        candidates = torch.nonzero(mask.flatten()).flatten()
+        perm = torch.randperm(candidates.numel(), generator=generator)[:num]
+        flat = candidates[perm]
+    elif mode == "grid":
+        rows = torch.arange(0, h, cell)
+        cols = torch.arange(0, w, cell)
+        r0, c0 = torch.meshgrid(rows, cols, indexing="ij")
+        r0, c0 = r0.flatten(), c0.flatten()
+        dr = (torch.rand(r0.shape, generator=generator) * torch.clamp(h - r0, max=cell)).long()
+        dc = (torch.rand(c0.shape, generator=generator) * torch.clamp(w - c0, max=cell)).long()
+        flat = (r0 + dr) * w + (c0 + dc)
+        flat = flat[mask.flatten()[flat]]
+        perm = torch.randperm(flat.numel(), generator=generator)[:num]
+        flat = flat[perm]
+    else:
+        raise ValueError(f"unknown selector mode '{mode}' (adaptive | grid | random)")
+    row, col = flat // w, flat % w
+    offset = (stride - 1) / 2.0
+    return torch.stack([col * stride + offset, row * stride + offset], dim=-1).to(torch.float32)
