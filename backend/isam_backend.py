@@ -1,0 +1,907 @@
+"""The GTSAM iSAM2 map: every keyframe pose and every frontend patch, fed the frontend's frozen edges.
+
+Variables: `X(frame id)` Pose3 = T_wc (camera-to-world), `L(patch id)` Point3 in the world.
+Factors, per `FactorBatch` (one `ISAM2.update` for the whole batch):
+- one `GenericProjectionFactorCal3_S2` per edge with min(weight) >= `cfg.min_weight`, per-axis sigma
+  `cfg.pixel_sigma / sqrt(weight)`, wrapped in the robust kernel `cfg.robust` (threshold `cfg.robust_k` in
+  sigmas); edges whose target is the patch's own host frame are not inserted (the host observation below
+  replaces them);
+- per new landmark: its observation in its host frame (host pixel, weight 1, same kernel) and a weak
+  `PriorFactorPoint3` at its initial point, sigma = depth x `LANDMARK_PRIOR_PIXELS` x pixel_sigma / f;
+- per new frame: a pose prior at the frontend's guess, which is the gauge prior (first frame), the scale
+  prior (second frame) or a very weak prior (all others).
+
+Why the priors (monocular BA is singular without them, and iSAM2 then throws IndeterminantLinearSystem):
+- Gauge: reprojection errors do not change under a rigid motion of the whole map, so the first frame ever
+  inserted gets a tight pose prior at its guess; the map stays in the frontend's world frame, which keeps the
+  poses the backend hands back comparable with the frontend window's.
+- Scale: they do not change under scaling the whole map either (monocular). The second inserted frame's
+  position is held tightly along the first-to-second baseline and loosely across it (rotation loose), so
+  exactly the distance between the two guesses - the frontend's scale - is fixed, not the direction of
+  travel, which the data determine. A frame that is (numerically) at the first frame's position cannot fix a
+  scale; the next frame is used instead.
+- A landmark with tiny parallax has an unconstrained depth, and a frame that only a couple of edges reach has
+  an unconstrained pose; the weak landmark and pose priors keep every elimination step positive definite while
+  pulling far less than the data (centred on the initial values, they bias a landmark by < 1e-3 of its initial
+  depth error in the synthetic tests; `refine` re-centres them on the estimate, which removes that bias, and
+  `reseed` on the corrected map). Patches with fewer than `MIN_OBSERVATIONS` distinct usable target frames
+  besides the host are not inserted at all: they are kept pending (with their edges) until a later batch
+  brings more edges.
+- Should an update still throw, the backend rebuilds iSAM2 from the factors it holds, retries the batch
+  without the landmark the exception names, and records (and logs) every factor it had to leave out in
+  `failures`; nothing is dropped silently.
+
+Relinearisation: iSAM2 relinearises a variable when its step exceeds a threshold. Poses use
+`cfg.relinearize_threshold` as it is (rad and map units). For a Point3 landmark the linearisation error
+scales with step / depth, so a fixed threshold in map units relinearises far points over and over (each
+time re-eliminating their cliques up to the root: the benchmark's 0.1-for-everything run had update spikes
+of seconds every `relinearize_skip` batches); landmarks therefore use `cfg.relinearize_threshold` x the
+median depth of the first batch's patches (ISAM2 takes one threshold per variable type).
+
+Factor indices: `add`, `add_pose_constraint` return the indices iSAM2's update assigned. They stay valid after
+`reseed` (which builds a new iSAM2 whose slots differ): the backend translates them, so `remove_factors`
+takes the indices as they were returned.
+
+Threads: with `cfg.asynchronous`, `add` plans the batch (validation, indices) on the caller's thread and
+queues the iSAM2 update for a worker thread; reads take the same lock as the worker and see the last
+update that finished. Note: the gtsam wrapper holds the GIL during `update`, so the overlap gained is with
+code that releases the GIL (torch, OpenCV), not with pure Python.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import re
+import threading
+import time
+from array import array
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from dinovo_slam.config import BackendConfig
+from dinovo_slam.errors import DinovoError
+from dinovo_slam.types import Estimate, FactorBatch, Intrinsics
+
+from . import factors as F
+
+log = logging.getLogger(__name__)
+
+MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
+MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
+_X_CHR, _L_CHR = ord("x"), ord("l")
+_SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
+
+
+class BackendError(DinovoError):
+    """The iSAM2 backend failed in a way it could not recover from, or was used after close()."""
+
+
+@dataclass
+class UpdateRecord:
+    """One iSAM2 update: what it was, how long `ISAM2.update` took, graph size after it."""
+
+    kind: str  # "batch" | "constraint" | "remove" | "reseed" | "refine" | "recovery"
+    seconds: float
+    new_factors: int
+    factors: int
+    landmarks: int
+    frames: int
+
+
+@dataclass
+class _Pending:
+    """A patch with too few usable observations so far, kept until more edges arrive."""
+
+    host: int
+    xy: np.ndarray
+    inv_depth: float
+    rgb: np.ndarray
+    edges: list[tuple[int, np.ndarray, np.ndarray]]  # (target frame, pixel (2,), per-axis sigma (2,))
+    guesses: dict[int, np.ndarray]
+
+
+@dataclass
+class _Op:
+    """One unit of work for the iSAM2 side, planned (indices assigned) on the caller's thread."""
+
+    kind: str  # "factors" | "remove"
+    label: str
+    handles: list[int] = field(default_factory=list)
+    factors: list = field(default_factory=list)
+    values: gtsam.Values | None = None
+    frame_priors: dict[int, tuple[int, str]] = field(default_factory=dict)  # fid -> (handle, kind)
+    landmarks: dict[int, tuple[int, np.ndarray, int]] = field(default_factory=dict)  # pid -> (host, rgb, prior)
+    remove: list[int] = field(default_factory=list)
+    keys: list[tuple[int, int]] = field(default_factory=list)  # per factor while planning
+    depths: list[float] = field(default_factory=list)  # of the new landmarks in their host frames
+    record: str = "batch"  # UpdateRecord.kind of its update
+
+
+_STOP = object()
+
+
+def _grow(a: np.ndarray, n: int, fill: int | bool) -> np.ndarray:
+    if n <= a.shape[0]:
+        return a
+    out = np.full((max(n, 2 * a.shape[0]),) + a.shape[1:], fill, dtype=a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+def _symbol(key: int) -> tuple[int, int]:
+    s = gtsam.Symbol(int(key))
+    return s.chr(), s.index()
+
+
+def _subset(values: gtsam.Values, keys: Iterable[int]) -> gtsam.Values:
+    """The entries of `values` for `keys` (poses X, points L)."""
+    out = gtsam.Values()
+    for k in keys:
+        k = int(k)
+        if _symbol(k)[0] == _X_CHR:
+            out.insert(k, values.atPose3(k))
+        else:
+            out.insert(k, values.atPoint3(k))
+    return out
+
+
+class IsamBackend:
+    """Incremental map of keyframe poses and patch landmarks (see the module docstring)."""
+
+    # landmarks relinearise relative to the scene depth (set False before the first add() for one threshold)
+    depth_relative_landmark_threshold: bool = True
+
+    def __init__(self, cfg: BackendConfig, intrinsics: Intrinsics) -> None:
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self._K = F.calibration(intrinsics)
+        self._kernel = F.robust_kernel(cfg.robust, cfg.robust_k)
+        self._lm_rel_sigma = F.LANDMARK_PRIOR_PIXELS * cfg.pixel_sigma / (0.5 * (intrinsics.fx + intrinsics.fy))
+        self._host_noise = F.pixel_noise(np.array([cfg.pixel_sigma, cfg.pixel_sigma]), self._kernel)
+
+        # Lock order: self._lock (iSAM2 side) may be held while taking self._plan_lock, never the reverse.
+        self._lock = threading.RLock()
+        self._plan_lock = threading.RLock()
+
+        # ---- planning side (caller's thread; what the graph will hold once queued work is done) ----
+        self._p_frames: set[int] = set()
+        self._p_landmarks: dict[int, int] = {}  # patch id -> host frame
+        self._p_pending: dict[int, _Pending] = {}
+        self._p_patch_handles: dict[int, array] = {}
+        self._p_key_refs: dict[int, int] = {}
+        self._p_last_guess: dict[int, np.ndarray] = {}
+        self._h_keys = np.zeros((4096, 2), np.int64)  # keys of each factor handle (0 = none)
+        self._h_live = np.zeros(4096, bool)
+        self._n_handles = 0
+        self._gauge_frame: int | None = None
+        self._gauge_pose: np.ndarray | None = None
+        self._scale_frame: int | None = None
+        self._counts = dict(batches=0, edges_received=0, edges_inserted=0, edges_below_min_weight=0,
+                            edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
+                            patches_invalid=0, pose_constraints=0, factors_removed=0)
+
+        # ---- iSAM2 side (worker thread in asynchronous mode; guarded by self._lock) ----
+        self._lm_relin: float | None = None  # landmark relinearisation threshold, set by the first landmarks
+        self._isam = gtsam.ISAM2(self._params())
+        self._h_slot = np.full(4096, -1, np.int64)  # handle -> iSAM2 factor slot (-1: not in iSAM2)
+        self._frames: set[int] = set()
+        self._landmarks: dict[int, tuple[int, np.ndarray]] = {}  # patch id -> (host, rgb)
+        self._frame_prior: dict[int, tuple[int, str]] = {}  # frame id -> (handle, gauge|scale|pose)
+        self._lm_prior: dict[int, int] = {}  # patch id -> handle of its weak prior
+        self._initial = gtsam.Values()
+        self._dead_keys: set[int] = set()
+        self.records: list[UpdateRecord] = []
+        self.failures: list[dict] = []
+        self._errors: list[BaseException] = []
+        self._num_factors = 0
+
+        self._closed = False
+        self._queue: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        if cfg.asynchronous:
+            self._queue = queue.Queue()
+            self._thread = threading.Thread(target=self._worker, name="isam-backend", daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------------ public API: inputs
+
+    def add(self, batch: FactorBatch) -> list[int]:
+        """Insert a batch (new frames, landmarks, projection factors) with one iSAM2 update.
+
+        Returns the factor indices of everything inserted (in asynchronous mode: the indices the queued
+        update will have). ValueError (nothing changed) if the batch references a frame that is neither in
+        the graph nor in `pose_guesses_wc`, or an unknown patch, or is malformed. Guesses of frames already
+        in the graph are not used as values (the backend's estimate stands), except as the host pose that
+        places a new patch's initial point.
+        """
+        return self._submit(lambda: self._plan_batch(batch))
+
+    def add_pose_constraint(self, frame_i: int, frame_j: int, T_ij: np.ndarray,
+                            sigmas: Sequence[float] | np.ndarray, robust: bool = False) -> list[int]:
+        """A BetweenFactorPose3 `T_ij = T_wi^-1 T_wj` between two frames in the graph.
+
+        `sigmas`: (rot rad, trans) or the six GTSAM-ordered [rx, ry, rz, tx, ty, tz]. `robust`: wrap the
+        noise in the configured robust kernel. Returns the factor indices.
+        """
+        def plan() -> _Op | None:
+            fi, fj = int(frame_i), int(frame_j)
+            for f in (fi, fj):
+                if f not in self._p_frames:
+                    raise ValueError(f"add_pose_constraint: frame {f} is not in the backend's graph")
+            T = F.checked_pose(T_ij, f"add_pose_constraint({fi}, {fj}): T_ij")
+            noise = F.between_noise(sigmas)
+            if robust and self._kernel is not None:
+                noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
+            op = _Op("factors", f"pose constraint {fi}->{fj}", values=gtsam.Values(), record="constraint")
+            factor = gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise)
+            self._new_handle(op, factor, X(fi), X(fj))
+            self._counts["pose_constraints"] += 1
+            return self._finish_plan(op)
+        return self._submit(plan)
+
+    def remove_factors(self, indices: Iterable[int]) -> None:
+        """Remove factors by the indices `add` / `add_pose_constraint` returned (one iSAM2 update).
+
+        A variable left without factors leaves the graph. Removing the gauge or scale prior makes the problem
+        singular (BackendError).
+        """
+        def plan() -> _Op | None:
+            hs = sorted({int(i) for i in indices})
+            bad = [h for h in hs if h < 0 or h >= self._n_handles or not self._h_live[h]]
+            if bad:
+                raise ValueError(f"remove_factors: no such factor index in the graph: {bad[:10]}"
+                                 + (" ..." if len(bad) > 10 else ""))
+            if not hs:
+                return None
+            self._forget(hs)
+            self._counts["factors_removed"] += len(hs)
+            return _Op("remove", f"remove {len(hs)} factors", remove=hs)
+        self._submit(plan)
+
+    def reseed(self, poses_wc: Mapping[int, np.ndarray], scales: Mapping[int, float] | None = None) -> None:
+        """Replace the estimate after a Sim(3) pose-graph correction and rebuild iSAM2, keeping every factor.
+
+        `poses_wc`: corrected T_wc per frame (frames left out keep their estimate). `scales`: per host frame,
+        the factor by which the correction scales that frame's landmark depths (default 1). Each landmark is
+        moved with its host frame: p_new = T_new_host (s_host * T_old_host^-1 p_old). The soft priors (gauge,
+        scale, weak pose and landmark priors) are re-centred on the new values, so they keep the correction.
+        """
+        self.flush()
+        scales = dict(scales or {})
+        with self._lock:
+            unknown = sorted(int(f) for f in set(poses_wc) | set(scales) if int(f) not in self._frames)
+            if unknown:
+                raise ValueError(f"reseed: frame(s) {unknown[:10]} are not in the backend's graph")
+            for f, s in scales.items():
+                if not (math.isfinite(float(s)) and float(s) > 0.0):
+                    raise ValueError(f"reseed: scale of frame {f} must be a positive number, got {s}")
+            new_poses = {int(f): F.checked_pose(T, f"reseed: pose of frame {f}") for f, T in poses_wc.items()}
+            if not self._frames:
+                return
+            est = self._isam.calculateEstimate()
+            values = gtsam.Values()
+            poses: dict[int, np.ndarray] = {}
+            for f in self._frames:
+                old = est.atPose3(X(f)).matrix()
+                poses[f] = new_poses.get(f, old)
+                values.insert(X(f), F.pose3(poses[f]))
+            for pid, (host, _) in self._landmarks.items():
+                p = est.atPoint3(L(pid))
+                if host in poses:
+                    T_old = est.atPose3(X(host)).matrix()
+                    p_c = (p - T_old[:3, 3]) @ T_old[:3, :3] * float(scales.get(host, 1.0))
+                    p = F.transform(poses[host], p_c)[0]
+                values.insert(L(pid), gtsam.Point3(p))
+            replace = {h: self._frame_prior_factor(f, kind, poses) for f, (h, kind) in self._frame_prior.items()}
+            replace.update(self._landmark_priors_at(values, poses))
+            self._rebuild(values, replace, kind="reseed")
+            self._initial = values
+            with self._plan_lock:
+                self._p_last_guess.update(poses)
+                if self._gauge_frame in poses:
+                    self._gauge_pose = poses[self._gauge_frame]
+
+    def refine(self, iterations: int = 2) -> None:
+        """Gauss-Newton iterations over the whole graph: rebuild iSAM2 linearised at the current estimate.
+
+        Incremental updates only relinearise variables whose step exceeds `relinearize_threshold`, so the
+        estimate carries linearisation error of that order; call this before exporting a final map. Each
+        iteration also re-centres the weak pose and landmark priors on the current estimate: they then act
+        as damping only, and the fixed point is the data's own optimum (gauge and scale priors stay). Each
+        iteration costs one batch elimination of the whole graph.
+        """
+        self.flush()
+        with self._lock:
+            for _ in range(max(0, int(iterations))):
+                if not self._frames:
+                    return
+                est = self._isam.calculateEstimate()
+                poses = {f: est.atPose3(X(f)).matrix() for f in self._frames}
+                replace = {h: F.weak_pose_prior(X(f), poses[f]) for f, (h, kind) in self._frame_prior.items()
+                           if kind == "pose"}
+                replace.update(self._landmark_priors_at(est, poses))
+                self._rebuild(est, replace, kind="refine")
+
+    def _landmark_priors_at(self, values: gtsam.Values, poses: Mapping[int, np.ndarray]) -> dict[int, object]:
+        """Every landmark's weak prior re-centred on `values` (depth measured from its host in `poses`)."""
+        out = {}
+        for pid, h in self._lm_prior.items():
+            host = self._landmarks[pid][0]
+            if host not in poses:
+                continue  # its host frame left the graph: the prior stays as it was
+            p = values.atPoint3(L(pid))
+            T = poses[host]
+            d = float(((p - T[:3, 3]) @ T[:3, :3])[2])
+            if d > 0.0:
+                out[h] = F.landmark_prior(L(pid), p, d, self._lm_rel_sigma)
+        return out
+
+    def flush(self) -> None:
+        """Wait until every queued batch is in the graph (no-op in synchronous mode).
+
+        Raises BackendError if the worker met an error it could not handle since the last flush.
+        """
+        if self._queue is not None:
+            self._queue.join()
+        with self._lock:
+            errors, self._errors = self._errors, []
+        if errors:
+            raise BackendError(f"backend worker failed {len(errors)} time(s); first: {errors[0]!r}") from errors[0]
+
+    def close(self) -> None:
+        """Insert everything still queued, stop the worker. Further add() calls raise BackendError."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread is not None and self._queue is not None:
+            self._queue.put(_STOP)
+            self._thread.join()
+            self._thread = None
+        with self._lock:
+            for exc in self._errors:
+                log.error("backend worker error: %r", exc)
+
+    def __enter__(self) -> "IsamBackend":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ public API: outputs
+
+    def has_frame(self, frame_id: int) -> bool:
+        with self._lock:
+            return int(frame_id) in self._frames
+
+    def frame_ids(self) -> list[int]:
+        with self._lock:
+            return sorted(self._frames)
+
+    def landmark_ids(self) -> list[int]:
+        with self._lock:
+            return sorted(self._landmarks)
+
+    def pose_wc(self, frame_id: int) -> np.ndarray:
+        """Current best T_wc (4x4) of a frame in the graph; KeyError if it is not (yet) there."""
+        with self._lock:
+            f = int(frame_id)
+            if f not in self._frames:
+                raise KeyError(f"frame {f} is not in the backend's graph")
+            return self._isam.calculateEstimatePose3(X(f)).matrix()
+
+    def poses_wc(self, frame_ids: Iterable[int]) -> dict[int, np.ndarray]:
+        with self._lock:
+            return {int(f): self.pose_wc(f) for f in frame_ids}
+
+    def point_w(self, patch_id: int) -> np.ndarray:
+        with self._lock:
+            p = int(patch_id)
+            if p not in self._landmarks:
+                raise KeyError(f"patch {p} is not in the backend's graph")
+            return np.asarray(self._isam.calculateEstimatePoint3(L(p)), dtype=np.float64)
+
+    def inv_depths(self, patch_ids: Iterable[int]) -> dict[int, float]:
+        """Current inverse depth of each patch in its host frame (for feeding back into the frontend)."""
+        with self._lock:
+            out = {}
+            for p in patch_ids:
+                host = self._landmarks[int(p)][0]
+                T = self._isam.calculateEstimatePose3(X(host)).matrix()
+                z = float(((self.point_w(p) - T[:3, 3]) @ T[:3, :3])[2])
+                out[int(p)] = 1.0 / z if z != 0.0 else math.inf
+            return out
+
+    def estimate(self) -> Estimate:
+        """All poses and landmark points (ids, colours) of the graph, from one full solve of the Bayes tree."""
+        with self._lock:
+            if not self._frames:
+                return Estimate({}, np.zeros((0, 3)), np.zeros((0,), np.int64), np.zeros((0, 3), np.uint8))
+            vals = self._isam.calculateEstimate()
+            poses = {f: vals.atPose3(X(f)).matrix() for f in sorted(self._frames)}
+            ids = np.array(sorted(self._landmarks), dtype=np.int64)
+            pts = gtsam.utilities.extractPoint3(vals).reshape(-1, 3)  # in key order = patch-id order
+            if pts.shape[0] != ids.shape[0]:  # pragma: no cover - guards the key-order assumption
+                pts = np.array([vals.atPoint3(L(int(p))) for p in ids]).reshape(-1, 3)
+            rgb = np.array([self._landmarks[int(p)][1] for p in ids], dtype=np.uint8).reshape(-1, 3)
+            return Estimate(poses, pts, ids, rgb)
+
+    def patch_factors(self, patch_id: int) -> list[int]:
+        """Indices of the factors that involve a patch's landmark (host observation, prior, edges)."""
+        with self._plan_lock:
+            return list(self._p_patch_handles.get(int(patch_id), ()))
+
+    def factor_graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """A copy of every factor in the graph and the initial values the variables were inserted with."""
+        self.flush()
+        with self._lock:
+            graph = gtsam.NonlinearFactorGraph()
+            held = self._isam.getFactorsUnsafe()
+            for slot in range(held.size()):
+                if held.exists(slot):
+                    graph.push_back(held.at(slot))
+            initial = gtsam.Values()
+            initial.insert(self._initial)
+            return graph, initial
+
+    @property
+    def update_times(self) -> list[float]:
+        """Wall time (s) of each batch's ISAM2.update."""
+        with self._lock:
+            return [r.seconds for r in self.records if r.kind == "batch"]
+
+    def stats(self) -> dict:
+        with self._lock, self._plan_lock:
+            t = np.array([r.seconds for r in self.records if r.kind == "batch"])
+            out = dict(self._counts)
+            out.update(
+                frames=len(self._frames), landmarks=len(self._landmarks), factors=self._num_factors,
+                patches_pending=len(self._p_pending), updates=len(self.records), batch_updates=int(t.size),
+                update_ms_mean=float(t.mean() * 1e3) if t.size else 0.0,
+                update_ms_median=float(np.median(t) * 1e3) if t.size else 0.0,
+                update_ms_max=float(t.max() * 1e3) if t.size else 0.0,
+                update_s_total=float(t.sum()),
+                landmark_relinearize_threshold=self._lm_relin,
+                failures=len(self.failures),
+                factors_rejected=sum(len(f["handles"]) for f in self.failures),
+                queued=self._queue.qsize() if self._queue is not None else 0,
+            )
+            return out
+
+    # ------------------------------------------------------------------ submission
+
+    def _submit(self, plan) -> list[int]:
+        if self._closed:
+            raise BackendError("the backend is closed")
+        if self._queue is None:
+            with self._lock, self._plan_lock:
+                op = plan()
+                if op is not None:
+                    self._apply(op)
+        else:
+            with self._plan_lock:
+                op = plan()
+                if op is not None:
+                    self._queue.put(op)
+        return list(op.handles) if op is not None else []
+
+    def _worker(self) -> None:
+        assert self._queue is not None
+        while True:
+            op = self._queue.get()
+            try:
+                if op is _STOP:
+                    return
+                with self._lock:
+                    self._apply(op)
+            except Exception as exc:  # recorded; flush() raises it on the caller's thread
+                log.exception("backend worker: %s failed", getattr(op, "label", op))
+                with self._lock:
+                    self._errors.append(exc)
+            finally:
+                self._queue.task_done()
+
+    # ------------------------------------------------------------------ planning (caller's thread)
+
+    def _new_handle(self, op: _Op, factor, key_a: int, key_b: int = 0) -> int:
+        """Queue a factor in `op`; its index is fixed now, the tables are filled by `_finish_plan`."""
+        h = self._n_handles + len(op.factors)
+        op.factors.append(factor)
+        op.keys.append((key_a, key_b))
+        return h
+
+    def _finish_plan(self, op: _Op) -> _Op:
+        n0, n = self._n_handles, len(op.factors)
+        if n:
+            self._h_keys = _grow(self._h_keys, n0 + n, 0)
+            self._h_live = _grow(self._h_live, n0 + n, False)
+            self._h_keys[n0:n0 + n] = np.array(op.keys, dtype=np.uint64).view(np.int64).reshape(n, 2)
+            self._h_live[n0:n0 + n] = True
+            refs = self._p_key_refs
+            for a, b in op.keys:
+                refs[a] = refs.get(a, 0) + 1
+                if b:
+                    refs[b] = refs.get(b, 0) + 1
+        op.handles = list(range(n0, n0 + n))
+        op.keys = []
+        self._n_handles = n0 + n
+        return op
+
+    def _forget(self, handles: Iterable[int]) -> None:
+        """Planning side: these factors are gone; variables left without factors leave the graph."""
+        by_patch: dict[int, set[int]] = {}
+        for h in handles:
+            if not self._h_live[h]:
+                continue
+            self._h_live[h] = False
+            for k in self._h_keys[h]:
+                k = int(k)
+                if not k:
+                    continue
+                c, idx = _symbol(k)
+                if c == _L_CHR:
+                    by_patch.setdefault(idx, set()).add(h)
+                n = self._p_key_refs.get(k, 0) - 1
+                if n > 0:
+                    self._p_key_refs[k] = n
+                    continue
+                self._p_key_refs.pop(k, None)
+                if c == _X_CHR:
+                    self._p_frames.discard(idx)
+                else:
+                    self._p_landmarks.pop(idx, None)
+        for pid, hs in by_patch.items():
+            if pid not in self._p_landmarks:
+                self._p_patch_handles.pop(pid, None)
+            elif pid in self._p_patch_handles:
+                self._p_patch_handles[pid] = array("q", (h for h in self._p_patch_handles[pid] if h not in hs))
+
+    def _plan_batch(self, batch: FactorBatch) -> _Op | None:
+        cfg = self.cfg
+        host = np.asarray(batch.host, dtype=np.int64).reshape(-1)
+        pids = np.asarray(batch.patch_ids, dtype=np.int64).reshape(-1)
+        tgt = np.asarray(batch.target_frame, dtype=np.int64).reshape(-1)
+        xy = np.asarray(batch.target_xy, dtype=np.float64).reshape(-1, 2)
+        w = np.asarray(batch.weight, dtype=np.float64).reshape(-1, 2)
+        E = host.shape[0]
+        if not (pids.shape[0] == tgt.shape[0] == xy.shape[0] == w.shape[0] == E):
+            raise ValueError(f"FactorBatch: edge arrays differ in length (host {E}, patch_ids {pids.shape[0]}, "
+                             f"target_frame {tgt.shape[0]}, target_xy {xy.shape[0]}, weight {w.shape[0]})")
+        npid = np.asarray(batch.new_patch_ids, dtype=np.int64).reshape(-1)
+        nhost = np.asarray(batch.new_patch_host, dtype=np.int64).reshape(-1)
+        nxy = np.asarray(batch.new_patch_xy, dtype=np.float64).reshape(-1, 2)
+        ninv = np.asarray(batch.new_patch_inv_depth, dtype=np.float64).reshape(-1)
+        nrgb = np.asarray(batch.new_patch_rgb).reshape(-1, 3)
+        P = npid.shape[0]
+        if not (nhost.shape[0] == nxy.shape[0] == ninv.shape[0] == nrgb.shape[0] == P):
+            raise ValueError("FactorBatch: new_patch_* arrays differ in length")
+        guesses = {int(f): T for f, T in (batch.pose_guesses_wc or {}).items()}
+
+        # ---- validate everything before changing any state ----
+        new_desc: dict[int, _Pending] = {}
+        rgb8 = np.clip(nrgb, 0, 255).astype(np.uint8)
+        inv = np.where(np.isfinite(nxy).all(1), ninv, np.nan).tolist()  # a bad pixel makes the patch invalid
+        for k, pid in enumerate(npid.tolist()):
+            if pid in new_desc or pid in self._p_landmarks or pid in self._p_pending:
+                raise ValueError(f"FactorBatch: patch {pid} is described as new but is already known")
+            new_desc[pid] = _Pending(int(nhost[k]), nxy[k].copy(), inv[k], rgb8[k], [], {})
+        referenced = set(host.tolist()) | set(tgt.tolist()) | set(nhost.tolist())
+        missing = sorted(f for f in referenced if f not in self._p_frames and f not in guesses)
+        if missing:
+            raise ValueError(f"FactorBatch: frame(s) {missing[:10]} are not in the backend's graph and have no "
+                             f"pose guess in pose_guesses_wc")
+        checked = {f: F.checked_pose(guesses[f], f"FactorBatch.pose_guesses_wc[{f}]")
+                   for f in referenced if f in guesses}
+        finite = np.isfinite(xy).all(1) & np.isfinite(w).all(1)
+        wmin = np.where(finite, w.min(1), -1.0)
+        to_host = finite & (tgt == host)
+        strong = finite & (wmin >= cfg.min_weight) & (wmin > 0.0)
+        keep = strong & ~to_host
+        sig = cfg.pixel_sigma / np.sqrt(np.where(keep[:, None], w, 1.0))  # per-axis sigma of each edge
+        pids_l, host_l, tgt_l, keep_l = pids.tolist(), host.tolist(), tgt.tolist(), keep.tolist()
+        by_patch: dict[int, list[int]] = {}
+        owner_of: dict[int, int] = {}
+        for e in range(E):
+            pid = pids_l[e]
+            owner = owner_of.get(pid)
+            if owner is None:
+                if pid in new_desc:
+                    owner = new_desc[pid].host
+                elif pid in self._p_landmarks:
+                    owner = self._p_landmarks[pid]
+                elif pid in self._p_pending:
+                    owner = self._p_pending[pid].host
+                else:
+                    raise ValueError(f"FactorBatch: edge {e} observes patch {pid}, which is neither new in this "
+                                     f"batch nor in the backend")
+                owner_of[pid] = owner
+            if host_l[e] != owner:
+                raise ValueError(f"FactorBatch: edge {e} says patch {pid} is hosted by frame {host_l[e]}, "
+                                 f"but it is hosted by frame {owner}")
+            if keep_l[e]:
+                by_patch.setdefault(pid, []).append(e)
+
+        c = self._counts
+        c["batches"] += 1
+        c["edges_received"] += E
+        c["edges_invalid"] += int((~finite).sum())
+        c["edges_to_host"] += int(to_host.sum())
+        c["edges_below_min_weight"] += int((finite & ~to_host & ~strong).sum())
+        c["patches_received"] += P
+        self._p_last_guess.update(checked)
+
+        # ---- which patches go in now ----
+        insert: list[tuple[int, _Pending]] = []
+        candidates = list(new_desc.items()) + [(p, self._p_pending[p]) for p in by_patch if p in self._p_pending]
+        for pid, desc in candidates:
+            if not (math.isfinite(desc.inv_depth) and desc.inv_depth > 0.0):
+                c["patches_invalid"] += 1
+                log.debug("patch %d: invalid inverse depth %r or pixel; not inserted", pid, desc.inv_depth)
+                self._p_pending.pop(pid, None)
+                continue
+            for e in by_patch.get(pid, ()):
+                desc.edges.append((tgt_l[e], xy[e], sig[e]))
+            targets = {t for t, _, _ in desc.edges}
+            if len(targets) >= MIN_OBSERVATIONS:
+                insert.append((pid, desc))
+                self._p_pending.pop(pid, None)
+            else:
+                for f in targets | {desc.host}:
+                    if f in checked:
+                        desc.guesses[f] = checked[f]
+                self._p_pending[pid] = desc
+        old_edges = [(pid, e) for pid, es in by_patch.items() if pid in self._p_landmarks for e in es]
+        if not insert and not old_edges:
+            return None
+
+        # ---- new frames (sorted by id: the first ever is the gauge frame, then the scale frame) ----
+        needed: dict[int, np.ndarray | None] = {}
+        for pid, desc in insert:
+            for f in {desc.host, *(t for t, _, _ in desc.edges)}:
+                if f not in self._p_frames:
+                    needed[f] = checked.get(f, desc.guesses.get(f))
+        for pid, e in old_edges:
+            f = tgt_l[e]
+            if f not in self._p_frames:
+                needed[f] = checked.get(f)
+        op = _Op("factors", f"batch {c['batches']}", values=gtsam.Values())
+        for f in sorted(needed):
+            T = needed[f]
+            if T is None:  # pragma: no cover - guesses were checked above or stored with the pending patch
+                raise ValueError(f"FactorBatch: no pose guess for frame {f}")
+            op.values.insert(X(f), F.pose3(T))
+            if self._gauge_frame is None:
+                kind = "gauge"
+                self._gauge_frame, self._gauge_pose = f, T
+            elif self._scale_frame is None and self._gauge_pose is not None and \
+                    F.baseline(self._gauge_pose, T) >= F.MIN_SCALE_BASELINE:
+                kind = "scale"
+                self._scale_frame = f
+            else:
+                kind = "pose"
+            h = self._new_handle(op, self._frame_prior_factor(f, kind, {f: T, self._gauge_frame: self._gauge_pose}),
+                                 X(f))
+            op.frame_priors[f] = (h, kind)
+            self._p_frames.add(f)
+            self._p_last_guess.setdefault(f, T)
+
+        # ---- landmarks and their factors ----
+        K, kernel, Factor, Sigmas = self._K, self._kernel, gtsam.GenericProjectionFactorCal3_S2, \
+            gtsam.noiseModel.Diagonal.Sigmas
+        Robust = gtsam.noiseModel.Robust.Create
+        intr = self.intrinsics
+        for pid, desc in insert:
+            T_host = checked.get(desc.host)
+            if T_host is None:
+                T_host = desc.guesses.get(desc.host, self._p_last_guess.get(desc.host))
+            depth = 1.0 / desc.inv_depth
+            p_c = np.array([(desc.xy[0] - intr.cx) / intr.fx * depth, (desc.xy[1] - intr.cy) / intr.fy * depth, depth])
+            p_w = T_host[:3, :3] @ p_c + T_host[:3, 3]
+            lk = L(pid)
+            op.values.insert(lk, p_w)
+            first = self._n_handles + len(op.factors)
+            prior_h = self._new_handle(op, F.landmark_prior(lk, p_w, depth, self._lm_rel_sigma), lk)
+            xk = X(desc.host)
+            self._new_handle(op, Factor(desc.xy, self._host_noise, xk, lk, K), xk, lk)
+            for t, uv, s_e in desc.edges:
+                noise = Sigmas(s_e) if kernel is None else Robust(kernel, Sigmas(s_e))
+                tk = X(t)
+                op.factors.append(Factor(uv, noise, tk, lk, K))
+                op.keys.append((tk, lk))
+            self._p_patch_handles[pid] = array("q", range(first, self._n_handles + len(op.factors)))
+            self._p_landmarks[pid] = desc.host
+            op.landmarks[pid] = (desc.host, desc.rgb, prior_h)
+            op.depths.append(depth)
+            c["patches_inserted"] += 1
+            c["edges_inserted"] += len(desc.edges)
+        for pid, e in old_edges:  # observations of landmarks already in the graph (e.g. loop edges)
+            noise = Sigmas(sig[e]) if kernel is None else Robust(kernel, Sigmas(sig[e]))
+            tk, lk = X(tgt_l[e]), L(pid)
+            h = self._new_handle(op, Factor(xy[e], noise, tk, lk, K), tk, lk)
+            self._p_patch_handles.setdefault(pid, array("q")).append(h)
+            c["edges_inserted"] += 1
+        return self._finish_plan(op)
+
+    def _frame_prior_factor(self, f: int, kind: str, poses: Mapping[int, np.ndarray]):
+        T = poses[f]
+        if kind == "gauge":
+            return F.gauge_prior(X(f), T)
+        if kind == "scale":
+            anchor = poses.get(self._gauge_frame) if self._gauge_frame is not None else None
+            if anchor is not None and F.baseline(anchor, T) >= F.MIN_SCALE_BASELINE:
+                return F.scale_prior(X(f), anchor, T)
+        return F.weak_pose_prior(X(f), T)
+
+    # ------------------------------------------------------------------ iSAM2 side (holds self._lock)
+
+    def _params(self) -> gtsam.ISAM2Params:
+        p = gtsam.ISAM2Params()
+        thr = self.cfg.relinearize_threshold
+        if self._lm_relin is None:
+            p.setRelinearizeThreshold(thr)
+        else:  # poses: as configured; landmarks: relative to the scene's depth (module docstring)
+            per_type = gtsam.ISAM2ThresholdMap()
+            per_type.insert(("x", np.full(6, thr)))
+            per_type.insert(("l", np.full(3, self._lm_relin)))
+            p.setRelinearizeThreshold(per_type)
+        p.relinearizeSkip = self.cfg.relinearize_skip
+        p.setFactorization("CHOLESKY")
+        p.findUnusedFactorSlots = False  # indices grow monotonically: an index never names two factors
+        return p
+
+    def _record(self, kind: str, seconds: float, new_factors: int) -> None:
+        self.records.append(UpdateRecord(kind, seconds, new_factors, self._num_factors, len(self._landmarks),
+                                         len(self._frames)))
+
+    def _apply(self, op: _Op) -> None:
+        self._h_slot = _grow(self._h_slot, self._n_handles, -1)
+        if op.kind == "remove":
+            self._apply_remove(op)
+        else:
+            self._apply_factors(op)
+
+    def _apply_factors(self, op: _Op) -> None:
+        if self._lm_relin is None and op.depths and self._num_factors == 0 and \
+                self.depth_relative_landmark_threshold:
+            self._lm_relin = self.cfg.relinearize_threshold * float(np.median(op.depths))
+            self._isam = gtsam.ISAM2(self._params())
+        handles, factors = op.handles, op.factors
+        if self._dead_keys:  # factors planned on variables an earlier failed update had to leave out
+            keep = [i for i, f in enumerate(factors)
+                    if all(k not in self._dead_keys or op.values.exists(k) for k in f.keys())]
+            if len(keep) < len(factors):
+                kept = set(keep)
+                dropped = [handles[i] for i in range(len(factors)) if i not in kept]
+                self._reject(op.label, dropped, "observes a variable an earlier failed update left out")
+                handles, factors = [handles[i] for i in keep], [factors[i] for i in keep]
+        values = op.values
+        for attempt in range(MAX_RECOVERY_TRIES + 1):
+            if not factors:
+                return
+            if attempt:
+                values = _subset(values, {k for f in factors for k in f.keys() if values.exists(k)})
+            graph = gtsam.NonlinearFactorGraph()
+            for f in factors:
+                graph.push_back(f)
+            t0 = time.perf_counter()
+            try:
+                result = self._isam.update(graph, values)
+            except Exception as exc:  # gtsam raises RuntimeError subclasses; be broad, then recover
+                handles, factors = self._recover(op, handles, factors, values, exc, attempt)
+                continue
+            self._commit(op, handles, factors, values, result, time.perf_counter() - t0)
+            return
+
+    def _commit(self, op: _Op, handles: list[int], factors: list, values: gtsam.Values,
+                result: gtsam.ISAM2Result, seconds: float) -> None:
+        slots = list(result.getNewFactorsIndices())
+        if len(slots) != len(handles):  # pragma: no cover - iSAM2 assigns one slot per new factor
+            raise BackendError(f"{op.label}: iSAM2 assigned {len(slots)} slots to {len(handles)} factors")
+        self._h_slot[np.asarray(handles, dtype=np.int64)] = slots
+        self._num_factors += len(handles)
+        live = set(handles)
+        for f, (h, kind) in op.frame_priors.items():
+            if h in live:
+                self._frames.add(f)
+                self._frame_prior[f] = (h, kind)
+        for pid, (host, rgb, prior_h) in op.landmarks.items():
+            if prior_h in live:
+                self._landmarks[pid] = (host, rgb)
+                self._lm_prior[pid] = prior_h
+        if self._dead_keys:
+            self._dead_keys.difference_update(values.keys())
+        self._initial.insert(values)
+        self._record(op.record, seconds, len(handles))
+
+    def _recover(self, op: _Op, handles: list[int], factors: list, values: gtsam.Values, exc: Exception,
+                 attempt: int) -> tuple[list[int], list]:
+        """An update threw: restore iSAM2 from the factors it held, leave out the offending landmark."""
+        msg = " ".join(str(exc).split())
+        log.warning("%s: iSAM2 update failed (%s); rebuilding and retrying", op.label, msg[:200])
+        self._rebuild(self._isam.getLinearizationPoint(), {}, kind="recovery")
+        m = _SYMBOL_RE.search(str(exc))
+        key = None
+        if m and m.group(1) == "l":
+            key = L(int(m.group(2)))
+        if key is None or not values.exists(key) or attempt >= MAX_RECOVERY_TRIES:
+            self._reject(op.label, handles, f"update failed: {msg[:300]}")
+            self._dead_keys.update(int(k) for k in values.keys())
+            return [], []
+        bad = [i for i, f in enumerate(factors) if key in f.keys()]
+        self._reject(op.label, [handles[i] for i in bad], f"landmark {gtsam.Symbol(key).string()}: {msg[:300]}")
+        self._dead_keys.add(int(key))
+        bad_set = set(bad)
+        return ([h for i, h in enumerate(handles) if i not in bad_set],
+                [f for i, f in enumerate(factors) if i not in bad_set])
+
+    def _reject(self, label: str, handles: list[int], reason: str) -> None:
+        if not handles:
+            return
+        log.warning("%s: %d factor(s) not inserted: %s", label, len(handles), reason)
+        self.failures.append(dict(label=label, handles=list(handles), reason=reason))
+        with self._plan_lock:
+            self._forget(handles)
+
+    def _apply_remove(self, op: _Op) -> None:
+        hs = np.asarray([h for h in op.remove if self._h_slot[h] >= 0], dtype=np.int64)
+        if hs.size == 0:
+            return
+        slots = [int(s) for s in self._h_slot[hs]]
+        self._h_slot[hs] = -1
+        self._num_factors -= int(hs.size)
+        t0 = time.perf_counter()
+        try:
+            result = self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), slots)
+            unused = list(result.getUnusedKeys())
+        except Exception as exc:
+            log.warning("%s: iSAM2 update failed (%s); rebuilding", op.label, " ".join(str(exc).split())[:200])
+            before = set(self._frames) | set(self._landmarks)
+            self._rebuild(self._isam.getLinearizationPoint(), {}, kind="recovery")
+            present = self._isam.getLinearizationPoint()
+            unused = [X(f) for f in before if f in self._frames and not present.exists(X(f))]
+            unused += [L(p) for p in self._landmarks if not present.exists(L(p))]
+        removed = set(hs.tolist())
+        for k in unused:
+            c, idx = _symbol(k)
+            if c == _X_CHR:
+                self._frames.discard(idx)
+                self._frame_prior.pop(idx, None)
+            else:
+                self._landmarks.pop(idx, None)
+                self._lm_prior.pop(idx, None)
+            if self._initial.exists(k):
+                self._initial.erase(k)
+        for f in [f for f, (h, _) in self._frame_prior.items() if h in removed]:
+            del self._frame_prior[f]
+        for p in [p for p, h in self._lm_prior.items() if h in removed]:
+            del self._lm_prior[p]
+        self._record("remove", time.perf_counter() - t0, 0)
+
+    def _rebuild(self, values: gtsam.Values, replace: Mapping[int, object], kind: str) -> None:
+        """A new iSAM2 holding every factor the old one held (priors in `replace` swapped), from `values`."""
+        held = self._isam.getFactorsUnsafe()
+        n = self._n_handles
+        live = np.nonzero(self._h_slot[:n] >= 0)[0]
+        order = live[np.argsort(self._h_slot[live], kind="stable")]
+        graph = gtsam.NonlinearFactorGraph()
+        for h in order.tolist():
+            f = replace.get(h)
+            graph.push_back(f if f is not None else held.at(int(self._h_slot[h])))
+        isam = gtsam.ISAM2(self._params())
+        t0 = time.perf_counter()
+        if graph.size():
+            keys = set(graph.keyVector())
+            missing = [k for k in keys if not values.exists(k)]
+            if missing:
+                raise BackendError(f"rebuild: no value for {[gtsam.Symbol(k).string() for k in missing[:5]]}")
+            try:
+                result = isam.update(graph, _subset(values, keys))
+            except Exception as exc:
+                raise BackendError(f"rebuilding iSAM2 failed: {' '.join(str(exc).split())[:300]}") from exc
+            self._h_slot[order] = list(result.getNewFactorsIndices())
+        self._isam = isam
+        self._record(kind, time.perf_counter() - t0, int(graph.size()))
