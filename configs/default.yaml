@@ -19,3 +19,6 @@ loop:
 runtime:
   device: auto
   seed: 0
+  # One thread: the classical frontend's per-frame work is many small torch/OpenCV calls, which run
+  # several times faster single-threaded on a 2-core machine than with threads fighting for the cores.
+  threads: 1

@@ -30,7 +30,9 @@ def _setup_logging(verbose: bool) -> None:
 def _print_run_summary(result) -> None:
     m = result.metrics
     line = f"run folder: {result.run_dir}\nframes: {m.get('frames')}  fps: {m.get('fps', 0):.2f}"
-    if "ate_rmse_m" in m:
+    if m.get("ate_rmse_m") is None and m.get("ate_se3_rmse_m") is not None:
+        line += f"\nno Sim(3) ATE ({m.get('ate_error')}); ATE after SE(3) alignment: {m['ate_se3_rmse_m']:.6f} m"
+    if m.get("ate_rmse_m") is not None:
         line += f"\nATE RMSE: {m['ate_rmse_m']:.6f} m  (Sim(3); path {m['path_length_m']:.2f} m, " \
                 f"{m['ate_percent_of_path']:.3f}%)"
     if not m.get("initialized", True):

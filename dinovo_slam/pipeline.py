@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .config import Config, save_config
+from .errors import TrajectoryError
 from .data import open_sequence
 from .progress import track
 from .run_folder import attach_log_file, create_run_folder, write_json
@@ -193,7 +194,16 @@ class Pipeline:
         from .plotting import plot_trajectories
 
         gt = Trajectory(np.array([self.timestamps[i] for i in ids]), np.stack([self.gt[i] for i in ids]))
-        m = evaluate(traj, gt)
+        try:
+            m = evaluate(traj, gt)
+        except TrajectoryError as exc:  # e.g. a trajectory that never moved: no Sim(3) alignment exists
+            log.warning("no Sim(3) ATE: %s", exc)
+            out = {"ate_rmse_m": None, "ate_error": str(exc), "gt_poses": len(ids)}
+            try:  # a rigid alignment still says how far the (static) estimate is from the ground truth
+                out["ate_se3_rmse_m"] = evaluate(traj, gt, align="se3").ate_rmse_m
+            except TrajectoryError:
+                pass
+            return out
         out = {"ate_rmse_m": m.ate_rmse_m, "path_length_m": m.path_length_m,
                "ate_percent_of_path": m.ate_percent_of_path, "rpe_trans_rmse_m": m.rpe_trans_rmse_m,
                "rpe_rot_rmse_deg": m.rpe_rot_rmse_deg, "sim3_scale": m.scale, "gt_poses": len(ids),

@@ -22,6 +22,7 @@ from .ba import bundle_adjust
 from .geometry_np import damped_linear_motion, inv_pose, project_patches
 from .lk import LKParams, PyramidCache, track_points
 from .patch_graph import PatchGraph
+from .projective import transform_and_project, unproject_patches
 from .selector import select_patches
 from .structure import structure_prior
 
@@ -31,6 +32,11 @@ MIN_INIT_TRACKS = 20  # essential-matrix initialisation needs this many tracked 
 MIN_INIT_PARALLAX_PX = 6.0  # median flow between the first and last init keyframe
 ESSENTIAL_PX = 1.0  # RANSAC inlier threshold of the essential matrix
 HUBER_PX = 2.5
+# After window BA an observation farther from its reprojection than OUTLIER_SCALE x the median residual
+# (at least OUTLIER_MIN_PX) is dropped and its track ends: this removes tracks that slide along occlusion
+# boundaries, which stay forward-backward consistent but bias rotation (measured on the synthetic loop).
+OUTLIER_SCALE = 3.0
+OUTLIER_MIN_PX = 0.5
 INIT_PATCH_FACTOR = 3  # keyframes before initialisation get this many times more patches: the two-view
 #                        geometry rests on the tracks of the first keyframe alone  # robust reweighting of window BA residuals
 
@@ -193,6 +199,7 @@ class ClassicalFrontend:
         else:
             for _ in range(self.cfg.update_iters):
                 self._window_ba(iterations=self.cfg.ba_iters)
+            self._reject_outliers()
         self._keyframe_removal()
         return self._freeze_old()
 
@@ -208,7 +215,9 @@ class ClassicalFrontend:
         npos = len(g.keyframes)
         age_of = {f: npos - i for i, f in enumerate(g.keyframes)}
         host_pos = np.array([age_of.get(int(h), 10**6) for h in g.p_host], dtype=np.int64)
-        live = g.p_alive & (g.p_last_frame == prev) & (host_pos <= self.cfg.patch_lifetime)
+        live = g.p_alive & (g.p_last_frame == prev)
+        if self.initialized:  # before, the first keyframe's tracks must reach the last init keyframe
+            live &= host_pos <= self.cfg.patch_lifetime
         ids = g.p_id[live]
         start = g.p_last_xy[live]
         guess = None
@@ -295,10 +304,43 @@ class ClassicalFrontend:
         g.p_invd[patch_rows] = invd.cpu().numpy()
         self.timings["ba"] += time.perf_counter() - t0
 
+    def _reject_outliers(self) -> None:
+        """Zero the weight of observations that disagree with the window's geometry and end their tracks.
+
+        Lucas-Kanade locks onto occlusion boundaries and repeated texture while staying forward-backward
+        consistent; the reprojection error after BA is what exposes such tracks.
+        """
+        g = self.graph
+        if g.e_patch.size == 0:
+            return
+        rows = g.rows(g.e_patch)
+        hosts = g.p_host[rows]
+        frames = np.array(g.keyframes)
+        live = np.isin(g.e_frame, frames) & np.isin(hosts, frames)
+        live &= g.e_w[:, 0] > 0
+        if not live.any():
+            return
+        index = {f: i for i, f in enumerate(g.keyframes)}
+        sel = np.flatnonzero(live)
+        dt, dev = self.dtype, self.device
+        poses = torch.as_tensor(np.stack([g.pose_cw[f] for f in g.keyframes]), dtype=dt, device=dev)
+        K = torch.as_tensor(self.K, dtype=dt, device=dev)
+        P = unproject_patches(torch.as_tensor(g.p_xy[rows[sel]], dtype=dt), torch.as_tensor(g.p_invd[rows[sel]], dtype=dt), K)
+        ii = torch.as_tensor([index[int(h)] for h in hosts[sel]])
+        jj = torch.as_tensor([index[int(f)] for f in g.e_frame[sel]])
+        coords, _, valid = transform_and_project(poses, P, K, ii, jj, torch.arange(sel.size))[:3]
+        err = torch.linalg.norm(coords - torch.as_tensor(g.e_xy[sel], dtype=dt), dim=-1).numpy()
+        err = np.where(valid.numpy() & np.isfinite(err), err, np.inf)
+        finite = err[np.isfinite(err)]
+        threshold = max(OUTLIER_MIN_PX, OUTLIER_SCALE * float(np.median(finite))) if finite.size else OUTLIER_MIN_PX
+        bad = np.zeros(g.e_patch.size, bool)
+        bad[sel] = ~(err < threshold)
+        if bad.any():
+            g.e_w[bad] = 0.0
+            g.p_alive[np.unique(rows[bad])] = False
+
     @staticmethod
     def _huber_weights(poses, xy, invd, K, ii, jj, kk, target, weight):
-        from .projective import transform_and_project, unproject_patches
-
         P = unproject_patches(xy, invd, K)
         coords, z, valid = transform_and_project(poses, P, K, ii, jj, kk)[:3]
         r = torch.linalg.norm(target - coords, dim=-1)

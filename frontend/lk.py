@@ -11,8 +11,8 @@ import numpy as np
 class LKParams:
     window: int = 21
     levels: int = 3
-    fb_sigma: float = 0.5  # forward-backward error (px) at which the weight halves
-    photo_sigma: float = 20.0  # mean window error (grey levels) at which the weight halves
+    fb_sigma: float = 2.0  # forward-backward error (px) at which the weight halves
+    photo_sigma: float = 60.0  # mean window error (grey levels) at which the weight halves
     max_fb: float = 2.0  # beyond this the track is declared lost
 
 
@@ -78,7 +78,7 @@ def track_points(cache: PyramidCache, src: int, dst: int, pts: np.ndarray, guess
                                            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p1 = p1.reshape(-1, 2).astype(np.float64)
     fb = np.linalg.norm(p0r.reshape(-1, 2) - pts, axis=1)
-    err = err.reshape(-1).astype(np.float64)
+    err = np.nan_to_num(err.reshape(-1), nan=1e3, posinf=1e3).astype(np.float64)
     w_img, h_img = image_size
     inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w_img - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h_img - 1)
     ok = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & np.isfinite(p1).all(axis=1) & inside & (fb < p.max_fb)
