@@ -7,6 +7,8 @@ attaches ground truth (`data.gt` if given, else the dataset's own), builds the p
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -128,6 +130,22 @@ class Sequence:
     def __iter__(self) -> Iterator[Frame]:
         for i, raw in self._iter_raw():
             yield self._make_frame(i, raw)
+
+    def frames(self, on_unreadable: Callable[[int, DatasetError], None] | None = None) -> Iterator[Frame]:
+        """Iterate the frames; with `on_unreadable`, a frame that cannot be read is reported and skipped.
+
+        Sources read strictly in order (video, bags) cannot skip: their errors end the iteration.
+        """
+        if on_unreadable is None or type(self)._iter_raw is not Sequence._iter_raw:
+            yield from self
+            return
+        for i, k in enumerate(self._sel):
+            try:
+                frame = self._make_frame(i, self._take_raw(int(k)))
+            except DatasetError as exc:
+                on_unreadable(i, exc)
+                continue
+            yield frame
 
     def __getitem__(self, i: int) -> Frame:
         n = len(self)
