@@ -122,17 +122,20 @@ def main() -> None:
         code = app(standalone_mode=False)
         sys.exit(code or 0)
     except DinovoError as exc:
-        console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        from rich.markup import escape
+
+        # soft_wrap: one line however long (scripts grep it); escape: brackets in a message are not markup
+        console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         console.print("interrupted")
         sys.exit(130)
-    except Exception as exc:  # click usage errors and the like
-        import click
-
-        if isinstance(exc, click.ClickException):
+    except Exception as exc:  # usage errors and the like
+        # typer >= 0.2x raises its own vendored click's exceptions (typer._click), not click.ClickException:
+        # recognise both by what they can do
+        if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
             exc.show()
             sys.exit(exc.exit_code)
         raise

@@ -18,7 +18,8 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 class Section(BaseModel):
     # Unknown keys are errors; assignments are validated too.
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # Numbers given to string keys (`--set data.camera=0`, `output.dir=2024`) are taken as text.
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, coerce_numbers_to_str=True)
 
 
 class DataConfig(Section):
@@ -61,8 +62,8 @@ class FrontendConfig(Section):
     # classical frontend (Lucas-Kanade)
     lk_window: int = Field(21, ge=5, le=63)
     lk_levels: int = Field(3, ge=0, le=6)
-    lk_fb_sigma: float = Field(0.5, gt=0.0, description="forward-backward error (px) at which weight halves")
-    lk_photo_sigma: float = Field(20.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")
+    lk_fb_sigma: float = Field(2.0, gt=0.0, description="forward-backward error (px) at which weight halves")
+    lk_photo_sigma: float = Field(60.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")
     dtype: Literal["float32", "float64", "bfloat16"] = "float32"
 
 
@@ -198,12 +199,19 @@ def _apply_override(tree: dict[str, Any], parts: list[str], value: Any) -> None:
     node[parts[-1]] = value
 
 
+def _leaf_keys(prefix: str, value: Any) -> list[str]:
+    """Full dotted keys under an unknown key (an unknown section names the keys given in it)."""
+    if isinstance(value, dict) and value:
+        return [k for sub, v in value.items() for k in _leaf_keys(f"{prefix}.{sub}", v)]
+    return [prefix]
+
+
 def _format_validation(exc: ValidationError) -> str:
     lines = []
     for err in exc.errors():
         key = ".".join(str(x) for x in err["loc"])
         if err["type"] == "extra_forbidden":
-            lines.append(f"unknown config key '{key}'")
+            lines += [f"unknown config key '{k}'" for k in _leaf_keys(key, err.get("input"))]
         else:
             lines.append(f"config key '{key}': {err['msg']} (got {err.get('input')!r})")
     return "; ".join(lines)

@@ -75,17 +75,19 @@ class Pipeline:
     def run(self) -> RunResult:
         cfg = self.cfg
         self.sequence = open_sequence(self.data, cfg.data)
+        seed_everything(cfg.runtime.seed, cfg.runtime.threads)
+        self.device = resolve_device(cfg.runtime.device)
+        # built before the run folder: missing weights or a bad device leave no empty run behind
+        self.frontend = self._build_frontend()
+        self.backend = self._build_backend()
         self.run_dir = create_run_folder(self.out or cfg.output.dir or Path("runs") / self.sequence.name)
         self._log_handler = attach_log_file(self.run_dir)
         logging.getLogger("evo").setLevel(logging.WARNING)
         save_config(cfg, self.run_dir / "config.yaml")
         log.info("run folder %s; reading %s", self.run_dir, self.data)
-        seed_everything(cfg.runtime.seed, cfg.runtime.threads)
-        self.device = resolve_device(cfg.runtime.device)
-        self.frontend = self._build_frontend()
-        self.backend = self._build_backend()
         self.timestamps: dict[int, float] = {}
         self.gt: dict[int, np.ndarray] = {}
+        self.skipped: list[int] = []
         self.status, self.error = "ok", None
         self.t_start = time.perf_counter()
         try:
@@ -122,8 +124,12 @@ class Pipeline:
             total: int | None = len(self.sequence)
         except TypeError:  # a live camera has no length
             total = None
-        for frame in track(self.sequence, total, "tracking", self.show_progress):
+        for frame in track(self.sequence.frames(self._skip_unreadable), total, "tracking", self.show_progress):
             self._process(frame)
+
+    def _skip_unreadable(self, index: int, exc: Exception) -> None:
+        log.warning("skipping frame %d: %s", index, exc)
+        self.skipped.append(index)
 
     def _process(self, frame: Frame) -> None:
         self.timestamps[frame.index] = frame.timestamp
@@ -162,6 +168,8 @@ class Pipeline:
                                    "frontend": self.cfg.frontend.kind}
         if self.error:
             metrics["error"] = self.error
+        if self.skipped:
+            metrics["skipped_frames"] = self.skipped
         traj = None
         try:
             traj = self._trajectory()
