@@ -32,6 +32,9 @@ MIN_INIT_TRACKS = 20  # essential-matrix initialisation needs this many tracked 
 MIN_INIT_PARALLAX_PX = 6.0  # median flow between the first and last init keyframe
 ESSENTIAL_PX = 1.0  # RANSAC inlier threshold of the essential matrix
 HUBER_PX = 2.5
+BACKWARD_KEYFRAMES = 3  # new patches get edges to this many previous keyframes
+MIN_TRACKED = 8  # fewer tracked patches than this and a frame is not used as a keyframe
+MAX_SKIPPED_LOST = 2  # after this many such frames in a row, tracking restarts from the current frame
 # After window BA an observation farther from its reprojection than OUTLIER_SCALE x the median residual
 # (at least OUTLIER_MIN_PX) is dropped and its track ends: this removes tracks that slide along occlusion
 # boundaries, which stay forward-backward consistent but bias rotation (measured on the synthetic loop).
@@ -57,6 +60,8 @@ class ClassicalFrontend:
         self.order: list[int] = []  # every frame id tracked, in order
         self.timings: dict[str, float] = {"lk": 0.0, "select": 0.0, "ba": 0.0, "total": 0.0}
         self.lost_frames = 0
+        self.consecutive_lost = 0
+        self.restarts = 0
         self.last_tracked = 0
 
     # ------------------------------------------------------------------------------------------------
@@ -187,19 +192,33 @@ class ClassicalFrontend:
             guess = damped_linear_motion(g.pose_cw[kf[-1]], g.pose_cw[kf[-2]], self.cfg.motion_damping)
         else:
             guess = g.pose_cw[prev].copy()
-        ids, res = self._track_live(prev, fid, guess, use_reprojection=True)
+        ids, res = self._track_live(prev, fid, guess, use_reprojection=True, dry_run=True)
         self.last_tracked = int(res.ok.sum())
-        self._commit_tracks(ids, res, fid)
-        recent = [f for f in kf[-3:]]
-        invd = self._median_inverse_depth(recent)
-        self._start_keyframe(fid, guess, rgb, gray, invd)
-        if self.last_tracked < 8:
+        if self.last_tracked < MIN_TRACKED:
             self.lost_frames += 1
-            log.warning("frame %d: only %d patches tracked; keeping the motion-model pose", fid, self.last_tracked)
-        else:
-            for _ in range(self.cfg.update_iters):
-                self._window_ba(iterations=self.cfg.ba_iters)
-            self._reject_outliers()
+            self.consecutive_lost += 1
+            if self.consecutive_lost <= MAX_SKIPPED_LOST:
+                # a blank, blurred or corrupt frame: it gets the motion-model pose, and the next frame is
+                # tracked from the last good keyframe again
+                log.warning("frame %d: only %d patches tracked; keeping the motion-model pose", fid,
+                            self.last_tracked)
+                self.nonkey[fid] = (prev, guess @ inv_pose(g.pose_cw[prev]))
+                self.lk.drop(fid)
+                return FactorBatch.empty()
+            # the last good keyframe is too far behind to track from: restart the tracks here, with the
+            # motion-model pose (what is still tracked keeps the new segment tied to the map)
+            log.warning("frame %d: tracking lost for %d frames; restarting tracks from this frame", fid,
+                        self.consecutive_lost)
+            self.restarts += 1
+        self.consecutive_lost = 0
+        self._end_lost_tracks(ids, res)
+        self._commit_tracks(ids, res, fid)
+        invd = self._median_inverse_depth(kf[-3:])
+        self._start_keyframe(fid, guess, rgb, gray, invd)
+        self._track_backward(fid)
+        for _ in range(self.cfg.update_iters):
+            self._window_ba(iterations=self.cfg.ba_iters)
+        self._reject_outliers()
         self._keyframe_removal()
         return self._freeze_old()
 
@@ -208,8 +227,12 @@ class ClassicalFrontend:
         sel = np.isin(g.p_host, frames)
         return float(np.median(g.p_invd[sel])) if sel.any() else 1.0
 
-    def _track_live(self, prev: int, fid: int, pose_guess_cw: np.ndarray, use_reprojection: bool):
-        """LK from each live patch's latest observation (in `prev`) into frame `fid`."""
+    def _track_live(self, prev: int, fid: int, pose_guess_cw: np.ndarray, use_reprojection: bool,
+                    dry_run: bool = False):
+        """LK from each live patch's latest observation (in `prev`) into frame `fid`.
+
+        Tracks that fail end there, unless `dry_run` (the caller decides after looking at the result).
+        """
         t0 = time.perf_counter()
         g = self.graph
         npos = len(g.keyframes)
@@ -232,10 +255,38 @@ class ClassicalFrontend:
                 sub[okm] = uv[okm]
                 guess[m] = sub
         res = track_points(self.lk, prev, fid, start, guess, self.image_size)
-        # patches not tracked this time are finished
-        g.p_alive[g.rows(ids[~res.ok])] = False
+        if guess is not None and not res.ok.all():
+            # a poor pose prediction sends LK astray: retry the failures from their previous position
+            retry = np.flatnonzero(~res.ok)
+            again = track_points(self.lk, prev, fid, start[retry], None, self.image_size)
+            for name in ("xy", "weight", "ok", "fb_error"):
+                getattr(res, name)[retry] = getattr(again, name)
+        if not dry_run:
+            self._end_lost_tracks(ids, res)
         self.timings["lk"] += time.perf_counter() - t0
         return ids, res
+
+    def _track_backward(self, fid: int) -> None:
+        """Edges from the new keyframe's patches to the previous keyframes (DPVO links new patches both
+        ways): chained LK back through up to BACKWARD_KEYFRAMES frames, so a new patch's depth is
+        constrained at once instead of one frame later."""
+        t0 = time.perf_counter()
+        g = self.graph
+        ids = g.p_id[g.p_host == fid]
+        pts = g.p_xy[g.rows(ids)]
+        src = fid
+        for dst in reversed(g.keyframes[-1 - BACKWARD_KEYFRAMES:-1]):
+            if ids.size == 0 or dst not in self.lk:
+                break
+            res = track_points(self.lk, src, dst, pts, None, self.image_size)
+            ok = res.ok
+            if ok.any():
+                g.add_edges(ids[ok], dst, res.xy[ok], res.weight[ok])
+            ids, pts, src = ids[ok], res.xy[ok], dst
+        self.timings["lk"] += time.perf_counter() - t0
+
+    def _end_lost_tracks(self, ids: np.ndarray, res) -> None:
+        self.graph.p_alive[self.graph.rows(ids[~res.ok])] = False
 
     def _commit_tracks(self, ids: np.ndarray, res, fid: int) -> None:
         g = self.graph
@@ -377,7 +428,8 @@ class ClassicalFrontend:
         hosts = [h for h in old if (g.p_host == h).any()]
         batch = g.freeze_hosts(hosts, self._all_poses_wc()) if hosts else FactorBatch.empty()
         g.retire_unused(keep_last=self.cfg.removal_window)
-        self.lk.keep_only({kf[-1]})  # the next frame is tracked from the newest keyframe only
+        # forward tracking needs the newest keyframe, backward edges the few before it
+        self.lk.keep_only(set(kf[-1 - BACKWARD_KEYFRAMES:]))
         return batch
 
     def finish(self) -> FactorBatch:
@@ -435,4 +487,4 @@ class ClassicalFrontend:
     def stats(self) -> dict[str, float]:
         return {**{f"{k}_s": v for k, v in self.timings.items()}, "keyframes_live": len(self.graph.keyframes),
                 "patches_live": int(self.graph.p_id.size), "edges_live": int(self.graph.e_patch.size),
-                "lost_frames": self.lost_frames, "initialized": self.initialized}
+                "lost_frames": self.lost_frames, "restarts": self.restarts, "initialized": self.initialized}
