@@ -20,7 +20,7 @@ from dinovo_slam.types import FactorBatch, Frame, Intrinsics
 
 from .ba import bundle_adjust
 from .geometry_np import damped_linear_motion, inv_pose, project_patches
-from .lk import LKParams, PyramidCache, track_points
+from .lk import LKParams, PyramidCache, global_shift, track_points
 from .patch_graph import PatchGraph
 from .projective import transform_and_project, unproject_patches
 from .selector import select_patches
@@ -33,6 +33,7 @@ MIN_INIT_PARALLAX_PX = 6.0  # median flow between the first and last init keyfra
 ESSENTIAL_PX = 1.0  # RANSAC inlier threshold of the essential matrix
 HUBER_PX = 2.5
 BACKWARD_KEYFRAMES = 3  # new patches get edges to this many previous keyframes
+RETRY_BELOW = 0.8  # when fewer than this fraction of tracks succeed, the failures are retried
 MIN_TRACKED = 8  # fewer tracked patches than this and a frame is not used as a keyframe
 MAX_SKIPPED_LOST = 2  # after this many such frames in a row, tracking restarts from the current frame
 # After window BA an observation farther from its reprojection than OUTLIER_SCALE x the median residual
@@ -255,10 +256,12 @@ class ClassicalFrontend:
                 sub[okm] = uv[okm]
                 guess[m] = sub
         res = track_points(self.lk, prev, fid, start, guess, self.image_size)
-        if guess is not None and not res.ok.all():
-            # a poor pose prediction sends LK astray: retry the failures from their previous position
+        if res.ok.mean() < RETRY_BELOW if res.ok.size else False:
+            # a poor (or no) pose prediction sends LK astray: retry the failures from their previous
+            # position moved by the dominant image shift
             retry = np.flatnonzero(~res.ok)
-            again = track_points(self.lk, prev, fid, start[retry], None, self.image_size)
+            shift = global_shift(self.lk.get(prev), self.lk.get(fid))
+            again = track_points(self.lk, prev, fid, start[retry], start[retry] + shift, self.image_size)
             for name in ("xy", "weight", "ok", "fb_error"):
                 getattr(res, name)[retry] = getattr(again, name)
         if not dry_run:
@@ -278,7 +281,8 @@ class ClassicalFrontend:
         for dst in reversed(g.keyframes[-1 - BACKWARD_KEYFRAMES:-1]):
             if ids.size == 0 or dst not in self.lk:
                 break
-            res = track_points(self.lk, src, dst, pts, None, self.image_size)
+            shift = global_shift(self.lk.get(src), self.lk.get(dst))
+            res = track_points(self.lk, src, dst, pts, pts + shift, self.image_size)
             ok = res.ok
             if ok.any():
                 g.add_edges(ids[ok], dst, res.xy[ok], res.weight[ok])
@@ -369,6 +373,7 @@ class ClassicalFrontend:
         frames = np.array(g.keyframes)
         live = np.isin(g.e_frame, frames) & np.isin(hosts, frames)
         live &= g.e_w[:, 0] > 0
+        live &= hosts != g.keyframes[-1]  # the newest patches' depths have had one BA only: not judged yet
         if not live.any():
             return
         index = {f: i for i, f in enumerate(g.keyframes)}

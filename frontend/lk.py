@@ -85,3 +85,18 @@ def track_points(cache: PyramidCache, src: int, dst: int, pts: np.ndarray, guess
     weight = 1.0 / (1.0 + (fb / p.fb_sigma) ** 2) / (1.0 + (err / p.photo_sigma) ** 2)
     weight = np.where(ok, weight, 0.0)
     return TrackResult(p1, weight, ok, fb)
+
+
+def global_shift(src: np.ndarray, dst: np.ndarray, scale: int = 4) -> np.ndarray:
+    """The dominant image translation from `src` to `dst` (pixels), by phase correlation at 1/scale.
+
+    A prior for LK where a pose prediction is missing or wrong: yaw makes most of the flow a shift, and
+    small images have too few pyramid levels for LK to bridge tens of pixels on its own.
+    """
+    h, w = src.shape[:2]
+    size = (max(8, w // scale), max(8, h // scale))
+    a = cv2.resize(src, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    b = cv2.resize(dst, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    window = cv2.createHanningWindow(size, cv2.CV_32F)
+    (dx, dy), _ = cv2.phaseCorrelate(a, b, window)
+    return np.array([dx * w / size[0], dy * h / size[1]])
