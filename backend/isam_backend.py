@@ -162,7 +162,8 @@ class IsamBackend:
         self._K = F.calibration(intrinsics)
         self._kernel = F.robust_kernel(cfg.robust, cfg.robust_k)
         self._lm_rel_sigma = F.LANDMARK_PRIOR_PIXELS * cfg.pixel_sigma / (0.5 * (intrinsics.fx + intrinsics.fy))
-        self._host_noise = F.pixel_noise(np.array([cfg.pixel_sigma, cfg.pixel_sigma]), self._kernel)
+        host_sigma = cfg.pixel_sigma * cfg.host_sigma_ratio
+        self._host_noise = F.pixel_noise(np.array([host_sigma, host_sigma]), self._kernel)
 
         # Lock order: self._lock (iSAM2 side) may be held while taking self._plan_lock, never the reverse.
         self._lock = threading.RLock()

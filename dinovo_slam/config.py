@@ -62,8 +62,8 @@ class FrontendConfig(Section):
     # classical frontend (Lucas-Kanade)
     lk_window: int = Field(21, ge=5, le=63)
     lk_levels: int = Field(3, ge=0, le=6)
-    lk_fb_sigma: float = Field(2.0, gt=0.0, description="forward-backward error (px) at which weight halves")
-    lk_photo_sigma: float = Field(60.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")
+    lk_fb_sigma: float = Field(3.0, gt=0.0, description="forward-backward error (px) at which weight halves")
+    lk_photo_sigma: float = Field(100.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")
     dtype: Literal["float32", "float64", "bfloat16"] = "float32"
 
 
@@ -72,6 +72,11 @@ class BackendConfig(Section):
     relinearize_threshold: float = Field(0.1, gt=0.0)
     relinearize_skip: int = Field(10, ge=1)
     pixel_sigma: float = Field(1.0, gt=0.0, description="sigma (px) of a weight-1 observation")
+    host_sigma_ratio: float = Field(
+        1.0, gt=0.0, le=10.0,
+        description="host-pixel observation sigma / pixel_sigma: 1 treats the selected pixel as a measurement "
+                    "(measured more accurate on KITTI); ~0.1 pins the landmark to its host ray, i.e. the "
+                    "frontend's own parametrisation")
     min_weight: float = Field(0.05, ge=0.0, le=1.0, description="edges below this weight are not inserted")
     robust: Literal["huber", "cauchy", "none"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)

@@ -32,7 +32,8 @@ MIN_INIT_TRACKS = 20  # essential-matrix initialisation needs this many tracked 
 MIN_INIT_PARALLAX_PX = 6.0  # median flow between the first and last init keyframe
 ESSENTIAL_PX = 1.0  # RANSAC inlier threshold of the essential matrix
 HUBER_PX = 2.5
-BACKWARD_KEYFRAMES = 3  # new patches get edges to this many previous keyframes
+BACKWARD_KEYFRAMES = 0  # new patches get edges to this many previous keyframes (DPVO links both ways);
+#   off: chained backward LK carries more outliers and made the synthetic loops less stable (RESULTS.md)
 RETRY_BELOW = 0.8  # when fewer than this fraction of tracks succeed, the failures are retried
 MIN_TRACKED = 8  # fewer tracked patches than this and a frame is not used as a keyframe
 MAX_SKIPPED_LOST = 2  # after this many such frames in a row, tracking restarts from the current frame

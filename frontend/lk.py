@@ -11,8 +11,8 @@ import numpy as np
 class LKParams:
     window: int = 21
     levels: int = 3
-    fb_sigma: float = 2.0  # forward-backward error (px) at which the weight halves
-    photo_sigma: float = 60.0  # mean window error (grey levels) at which the weight halves
+    fb_sigma: float = 3.0  # forward-backward error (px) at which the weight halves
+    photo_sigma: float = 100.0  # mean window error (grey levels) at which the weight halves
     max_fb: float = 2.0  # beyond this the track is declared lost
 
 
