@@ -35,6 +35,7 @@ HUBER_PX = 2.5
 BACKWARD_KEYFRAMES = 0  # new patches get edges to this many previous keyframes (DPVO links both ways);
 #   off: chained backward LK carries more outliers and made the synthetic loops less stable (RESULTS.md)
 RETRY_BELOW = 0.8  # when fewer than this fraction of tracks succeed, the failures are retried
+MAX_GAP_RATIO = 4.0  # the motion model extrapolates at most this many inter-keyframe intervals
 MIN_TRACKED = 8  # fewer tracked patches than this and a frame is not used as a keyframe
 MAX_SKIPPED_LOST = 2  # after this many such frames in a row, tracking restarts from the current frame
 # After window BA an observation farther from its reprojection than OUTLIER_SCALE x the median residual
@@ -60,10 +61,12 @@ class ClassicalFrontend:
         self.image_size: tuple[int, int] | None = None
         self.nonkey: dict[int, tuple[int, np.ndarray]] = {}  # frame -> (reference frame, T_frame_cw @ T_ref_wc)
         self.order: list[int] = []  # every frame id tracked, in order
+        self.position: dict[int, int] = {}  # frame id -> its place in `order`
         self.timings: dict[str, float] = {"lk": 0.0, "select": 0.0, "ba": 0.0, "total": 0.0}
         self.lost_frames = 0
         self.consecutive_lost = 0
         self.restarts = 0
+        self.refused_steps = 0
         self.last_tracked = 0
 
     # ------------------------------------------------------------------------------------------------
@@ -76,6 +79,7 @@ class ClassicalFrontend:
             raise ValueError(f"frame {frame.index} ({frame.name}): size {gray.shape[::-1]} differs from the "
                              f"sequence's {self.image_size}")
         fid = frame.index
+        self.position[fid] = len(self.order)
         self.order.append(fid)
         self.lk.add(fid, gray)
         if not self.graph.keyframes:
@@ -191,7 +195,11 @@ class ClassicalFrontend:
         kf = g.keyframes
         prev = kf[-1]
         if len(kf) >= 2:
-            guess = damped_linear_motion(g.pose_cw[kf[-1]], g.pose_cw[kf[-2]], self.cfg.motion_damping)
+            # the last motion, scaled by the frames elapsed (frames skipped after a loss count)
+            pos = self.position
+            gap = (pos[fid] - pos[kf[-1]]) / max(1, pos[kf[-1]] - pos[kf[-2]])
+            guess = damped_linear_motion(g.pose_cw[kf[-1]], g.pose_cw[kf[-2]],
+                                         self.cfg.motion_damping * min(gap, MAX_GAP_RATIO))
         else:
             guess = g.pose_cw[prev].copy()
         ids, res = self._track_live(prev, fid, guess, use_reprojection=True, dry_run=True)
@@ -347,13 +355,25 @@ class ClassicalFrontend:
         K = torch.as_tensor(self.K, dtype=dt, device=dev)
         fixed_mask = torch.tensor([f not in free_set for f in kf], device=dev)
         ii_t, jj_t, kk_t = (torch.as_tensor(a, device=dev) for a in (ii, jj, kk))
+        args = (xy, K, ii_t, jj_t, kk_t, target, weight)
         with torch.no_grad():
+            cost = self._robust_cost(poses, invd, *args)
             for _ in range(max(1, iterations // 2)):
-                # robust reweighting from the current residuals (Huber), then Gauss-Newton steps
+                # robust reweighting from the current residuals (Huber), then Gauss-Newton steps; a step
+                # that raises the robust cost is retried with heavier damping, then refused (a bad pose
+                # prediction must not blow the window up)
                 w_eff = self._huber_weights(poses, xy, invd, K, ii_t, jj_t, kk_t, target, weight)
-                poses, invd = bundle_adjust(poses, xy, invd, K, ii_t, jj_t, kk_t, target, w_eff, fixed_mask,
-                                            iterations=min(2, iterations), damping=self.cfg.ba_damping,
-                                            max_residual=self.cfg.max_residual)
+                for damping in (self.cfg.ba_damping, self.cfg.ba_damping * 1e3):
+                    new_poses, new_invd = bundle_adjust(poses, xy, invd, K, ii_t, jj_t, kk_t, target, w_eff,
+                                                        fixed_mask, iterations=min(2, iterations),
+                                                        damping=damping, max_residual=self.cfg.max_residual)
+                    new_cost = self._robust_cost(new_poses, new_invd, *args)
+                    if new_cost <= cost:
+                        poses, invd, cost = new_poses, new_invd, new_cost
+                        break
+                else:
+                    self.refused_steps += 1
+                    break
         poses_np = poses.cpu().numpy()
         for f, i in index.items():
             g.pose_cw[f] = poses_np[i]
@@ -374,7 +394,8 @@ class ClassicalFrontend:
         frames = np.array(g.keyframes)
         live = np.isin(g.e_frame, frames) & np.isin(hosts, frames)
         live &= g.e_w[:, 0] > 0
-        live &= hosts != g.keyframes[-1]  # the newest patches' depths have had one BA only: not judged yet
+        # the newest pose and the newest patches' depths have had one BA only: judged at the next frame
+        live &= (hosts != g.keyframes[-1]) & (g.e_frame != g.keyframes[-1])
         if not live.any():
             return
         index = {f: i for i, f in enumerate(g.keyframes)}
@@ -395,6 +416,16 @@ class ClassicalFrontend:
         if bad.any():
             g.e_w[bad] = 0.0
             g.p_alive[np.unique(rows[bad])] = False
+
+    def _robust_cost(self, poses, invd, xy, K, ii, jj, kk, target, weight) -> float:
+        """Weighted Huber cost of the window; edges that leave the image or the camera's front count fully."""
+        P = unproject_patches(xy, invd, K)
+        coords, _, valid = transform_and_project(poses, P, K, ii, jj, kk)[:3]
+        r = torch.linalg.norm(target - coords, dim=-1)
+        r = torch.where(valid & torch.isfinite(r), r.clamp(max=self.cfg.max_residual),
+                        torch.full_like(r, self.cfg.max_residual))
+        huber = torch.where(r <= HUBER_PX, 0.5 * r * r, HUBER_PX * (r - 0.5 * HUBER_PX))
+        return float((weight.mean(dim=-1) * huber).sum())
 
     @staticmethod
     def _huber_weights(poses, xy, invd, K, ii, jj, kk, target, weight):
@@ -493,4 +524,4 @@ class ClassicalFrontend:
     def stats(self) -> dict[str, float]:
         return {**{f"{k}_s": v for k, v in self.timings.items()}, "keyframes_live": len(self.graph.keyframes),
                 "patches_live": int(self.graph.p_id.size), "edges_live": int(self.graph.e_patch.size),
-                "lost_frames": self.lost_frames, "restarts": self.restarts, "initialized": self.initialized}
+                "lost_frames": self.lost_frames, "restarts": self.restarts, "refused_ba_steps": self.refused_steps, "initialized": self.initialized}
