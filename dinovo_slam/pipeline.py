@@ -25,6 +25,8 @@ from .types import FactorBatch, Frame
 
 log = logging.getLogger("dinovo_slam.pipeline")
 
+FEEDBACK_FRACTION = 0.05  # backend/frontend disagreement (fraction of the compared path) that triggers feedback
+
 
 def resolve_device(name: str) -> str:
     """`auto` becomes cuda when a GPU is usable, else cpu (torch imported here, never at package import)."""
@@ -88,6 +90,7 @@ class Pipeline:
         self.timestamps: dict[int, float] = {}
         self.gt: dict[int, np.ndarray] = {}
         self.skipped: list[int] = []
+        self.feedbacks = 0
         self.status, self.error = "ok", None
         self.t_start = time.perf_counter()
         try:
@@ -141,6 +144,29 @@ class Pipeline:
         if self.backend is None or batch.num_edges == 0:
             return
         self.backend.add(batch)
+        if self.cfg.backend.feedback and not self.cfg.backend.asynchronous:
+            self._feed_back()
+
+    def _feed_back(self) -> None:
+        """Move the frontend's window to the backend's estimate when the two disagree by much.
+
+        Without loop closure they agree to a fraction of a percent and nothing happens; a large correction
+        (e.g. after a loop constraint) must reach the window, or the frontend would keep building on the
+        old estimate.
+        """
+        live = self.frontend.window_poses_wc()
+        common = [f for f in self.backend.frame_ids() if f in live]
+        if len(common) < 2:
+            return
+        ours = {f: live[f] for f in common}
+        theirs = self.backend.poses_wc(common)
+        centres = np.array([ours[f][:3, 3] for f in sorted(common)])
+        extent = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
+        worst = max(float(np.linalg.norm(ours[f][:3, 3] - theirs[f][:3, 3])) for f in common)
+        if extent > 0 and worst > FEEDBACK_FRACTION * extent:
+            log.info("backend correction of %.3f (window extent %.3f): moving the frontend window", worst, extent)
+            self.frontend.apply_correction(theirs)
+            self.feedbacks += 1
 
     # --- outputs -------------------------------------------------------------------------------------
     def _final_keyframe_poses(self) -> dict[int, np.ndarray] | None:
@@ -170,6 +196,7 @@ class Pipeline:
             metrics["error"] = self.error
         if self.skipped:
             metrics["skipped_frames"] = self.skipped
+        metrics["backend_feedbacks"] = self.feedbacks
         traj = None
         try:
             traj = self._trajectory()

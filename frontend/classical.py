@@ -485,6 +485,9 @@ class ClassicalFrontend:
     def keyframe_poses_wc(self) -> dict[int, np.ndarray]:
         return self._all_poses_wc()
 
+    def window_poses_wc(self) -> dict[int, np.ndarray]:
+        return {f: inv_pose(T) for f, T in self.graph.pose_cw.items()}
+
     def trajectory_wc(self, keyframe_poses_wc: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         key = self._all_poses_wc()
         if keyframe_poses_wc:

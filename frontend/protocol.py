@@ -23,6 +23,10 @@ class Frontend(Protocol):
         """The frontend's current estimate (T_wc) of every keyframe it has seen, by frame index."""
         ...
 
+    def window_poses_wc(self) -> dict[int, np.ndarray]:
+        """T_wc of the keyframes still in the frontend's graph (what a correction can move)."""
+        ...
+
     def trajectory_wc(self, keyframe_poses_wc: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
         """A pose (T_wc) for every frame tracked so far; keyframe poses may be given (e.g. the backend's)."""
         ...

@@ -177,3 +177,23 @@ def test_euroc_static_head_does_not_invent_motion(tmp_path):
     else:
         traj = read_trajectory(result.run_dir / "trajectory_tum.txt")
         assert np.ptp(traj.positions, axis=0).max() < 1e-9  # no motion was invented
+
+
+def test_correction_moves_the_frontend_window(drive):
+    """Backend feedback: corrected poses reach the window; keyframes not given move rigidly with them."""
+    from dinovo_slam.data import open_sequence
+    from dinovo_slam.frontend import build_frontend
+
+    cfg = load_config("default", ["data.end=30"])
+    seq = open_sequence(drive, cfg.data)
+    frontend = build_frontend(cfg.frontend, seq.intrinsics)
+    for frame in seq:
+        frontend.track(frame)
+    before = frontend.window_poses_wc()
+    shift = np.eye(4)
+    shift[:3, 3] = [1.0, 0.0, 0.0]
+    given = sorted(before)[-5:]
+    frontend.apply_correction({f: shift @ before[f] for f in given})
+    after = frontend.window_poses_wc()
+    for f in before:  # every window keyframe moved by exactly the correction
+        np.testing.assert_allclose(after[f], shift @ before[f], atol=1e-9)
