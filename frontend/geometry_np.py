@@ -44,7 +44,3 @@ def damped_linear_motion(prev_cw: np.ndarray, prev2_cw: np.ndarray, damping: flo
     delta = prev_cw @ inv_pose(prev2_cw)
     return se3_exp_np(damping * se3_log_np(delta)) @ prev_cw
 
-
-def interpolate_pose(T0: np.ndarray, T1: np.ndarray, alpha: float) -> np.ndarray:
-    delta = T1 @ inv_pose(T0)
-    return se3_exp_np(alpha * se3_log_np(delta)) @ T0
