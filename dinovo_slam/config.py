@@ -81,7 +81,9 @@ class BackendConfig(Section):
     robust: Literal["huber", "cauchy", "none"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
     asynchronous: bool = False
-    feedback: bool = True
+    feedback: bool = Field(False, description="move the frontend window to the backend estimate on large "
+                                             "corrections (for loop closure; off: it raised the 600-frame "
+                                             "loop ATE from 1.41 m to 3.29 m)")
 
 
 class LoopConfig(Section):
