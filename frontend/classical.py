@@ -31,7 +31,7 @@ log = logging.getLogger("dinovo_slam.frontend")
 MIN_INIT_TRACKS = 20  # essential-matrix initialisation needs this many tracked patches (and inliers)
 MIN_INIT_PARALLAX_PX = 6.0  # median flow between the first and last init keyframe
 ESSENTIAL_PX = 1.0  # RANSAC inlier threshold of the essential matrix
-HUBER_PX = 2.5
+HUBER_PX = 2.5  # robust reweighting of window BA residuals
 BACKWARD_KEYFRAMES = 0  # new patches get edges to this many previous keyframes (DPVO links both ways);
 #   off: chained backward LK carries more outliers and made the synthetic loops less stable (RESULTS.md)
 RETRY_BELOW = 0.8  # when fewer than this fraction of tracks succeed, the failures are retried
@@ -44,7 +44,7 @@ MAX_SKIPPED_LOST = 2  # after this many such frames in a row, tracking restarts 
 OUTLIER_SCALE = 3.0
 OUTLIER_MIN_PX = 0.5
 INIT_PATCH_FACTOR = 3  # keyframes before initialisation get this many times more patches: the two-view
-#                        geometry rests on the tracks of the first keyframe alone  # robust reweighting of window BA residuals
+#                        geometry rests on the tracks of the first keyframe alone
 
 
 class ClassicalFrontend:
@@ -265,7 +265,7 @@ class ClassicalFrontend:
                 sub[okm] = uv[okm]
                 guess[m] = sub
         res = track_points(self.lk, prev, fid, start, guess, self.image_size)
-        if res.ok.mean() < RETRY_BELOW if res.ok.size else False:
+        if res.ok.size and res.ok.mean() < RETRY_BELOW:
             # a poor (or no) pose prediction sends LK astray: retry the failures from their previous
             # position moved by the dominant image shift
             retry = np.flatnonzero(~res.ok)
@@ -355,21 +355,23 @@ class ClassicalFrontend:
         K = torch.as_tensor(self.K, dtype=dt, device=dev)
         fixed_mask = torch.tensor([f not in free_set for f in kf], device=dev)
         ii_t, jj_t, kk_t = (torch.as_tensor(a, device=dev) for a in (ii, jj, kk))
-        args = (xy, K, ii_t, jj_t, kk_t, target, weight)
+        edges = (xy, K, ii_t, jj_t, kk_t, target)
         with torch.no_grad():
-            cost = self._robust_cost(poses, invd, *args)
+            r, valid = self._residuals(poses, invd, *edges)
+            cost = self._robust_cost(r, valid, weight)
             for _ in range(max(1, iterations // 2)):
                 # robust reweighting from the current residuals (Huber), then Gauss-Newton steps; a step
                 # that raises the robust cost is retried with heavier damping, then refused (a bad pose
                 # prediction must not blow the window up)
-                w_eff = self._huber_weights(poses, xy, invd, K, ii_t, jj_t, kk_t, target, weight)
+                w_eff = self._huber_weights(r, valid, weight)
                 for damping in (self.cfg.ba_damping, self.cfg.ba_damping * 1e3):
                     new_poses, new_invd = bundle_adjust(poses, xy, invd, K, ii_t, jj_t, kk_t, target, w_eff,
                                                         fixed_mask, iterations=min(2, iterations),
                                                         damping=damping, max_residual=self.cfg.max_residual)
-                    new_cost = self._robust_cost(new_poses, new_invd, *args)
+                    new_r, new_valid = self._residuals(new_poses, new_invd, *edges)
+                    new_cost = self._robust_cost(new_r, new_valid, weight)
                     if new_cost <= cost:
-                        poses, invd, cost = new_poses, new_invd, new_cost
+                        poses, invd, cost, r, valid = new_poses, new_invd, new_cost, new_r, new_valid
                         break
                 else:
                     self.refused_steps += 1
@@ -403,11 +405,12 @@ class ClassicalFrontend:
         dt, dev = self.dtype, self.device
         poses = torch.as_tensor(np.stack([g.pose_cw[f] for f in g.keyframes]), dtype=dt, device=dev)
         K = torch.as_tensor(self.K, dtype=dt, device=dev)
-        P = unproject_patches(torch.as_tensor(g.p_xy[rows[sel]], dtype=dt), torch.as_tensor(g.p_invd[rows[sel]], dtype=dt), K)
         ii = torch.as_tensor([index[int(h)] for h in hosts[sel]])
         jj = torch.as_tensor([index[int(f)] for f in g.e_frame[sel]])
-        coords, _, valid = transform_and_project(poses, P, K, ii, jj, torch.arange(sel.size))[:3]
-        err = torch.linalg.norm(coords - torch.as_tensor(g.e_xy[sel], dtype=dt), dim=-1).numpy()
+        r, valid = self._residuals(poses, torch.as_tensor(g.p_invd[rows[sel]], dtype=dt),
+                                   torch.as_tensor(g.p_xy[rows[sel]], dtype=dt), K, ii, jj, torch.arange(sel.size),
+                                   torch.as_tensor(g.e_xy[sel], dtype=dt))
+        err = r.numpy()
         err = np.where(valid.numpy() & np.isfinite(err), err, np.inf)
         finite = err[np.isfinite(err)]
         threshold = max(OUTLIER_MIN_PX, OUTLIER_SCALE * float(np.median(finite))) if finite.size else OUTLIER_MIN_PX
@@ -417,21 +420,22 @@ class ClassicalFrontend:
             g.e_w[bad] = 0.0
             g.p_alive[np.unique(rows[bad])] = False
 
-    def _robust_cost(self, poses, invd, xy, K, ii, jj, kk, target, weight) -> float:
-        """Weighted Huber cost of the window; edges that leave the image or the camera's front count fully."""
+    @staticmethod
+    def _residuals(poses, invd, xy, K, ii, jj, kk, target):
+        """Reprojection error (E,) of every edge and whether its point is in front of the target camera."""
         P = unproject_patches(xy, invd, K)
         coords, _, valid = transform_and_project(poses, P, K, ii, jj, kk)[:3]
-        r = torch.linalg.norm(target - coords, dim=-1)
+        return torch.linalg.norm(target - coords, dim=-1), valid
+
+    def _robust_cost(self, r, valid, weight) -> float:
+        """Weighted Huber cost of the window; edges that leave the image or the camera's front count fully."""
         r = torch.where(valid & torch.isfinite(r), r.clamp(max=self.cfg.max_residual),
                         torch.full_like(r, self.cfg.max_residual))
         huber = torch.where(r <= HUBER_PX, 0.5 * r * r, HUBER_PX * (r - 0.5 * HUBER_PX))
         return float((weight.mean(dim=-1) * huber).sum())
 
     @staticmethod
-    def _huber_weights(poses, xy, invd, K, ii, jj, kk, target, weight):
-        P = unproject_patches(xy, invd, K)
-        coords, z, valid = transform_and_project(poses, P, K, ii, jj, kk)[:3]
-        r = torch.linalg.norm(target - coords, dim=-1)
+    def _huber_weights(r, valid, weight):
         scale = torch.where(r > HUBER_PX, HUBER_PX / r.clamp(min=1e-9), torch.ones_like(r))
         return weight * scale[:, None] * valid[:, None].to(weight.dtype)
 
@@ -463,7 +467,7 @@ class ClassicalFrontend:
         kf = g.keyframes
         old = kf[: max(0, len(kf) - self.cfg.removal_window)]
         hosts = [h for h in old if (g.p_host == h).any()]
-        batch = g.freeze_hosts(hosts, self._all_poses_wc()) if hosts else FactorBatch.empty()
+        batch = g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
         g.retire_unused(keep_last=self.cfg.removal_window)
         # forward tracking needs the newest keyframe, backward edges the few before it
         self.lk.keep_only(set(kf[-1 - BACKWARD_KEYFRAMES:]))
@@ -474,7 +478,7 @@ class ClassicalFrontend:
         if not self.initialized:
             return FactorBatch.empty()
         hosts = sorted(set(int(h) for h in g.p_host))
-        return g.freeze_hosts(hosts, self._all_poses_wc()) if hosts else FactorBatch.empty()
+        return g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
 
     # --- outputs -------------------------------------------------------------------------------------
     def _all_poses_wc(self) -> dict[int, np.ndarray]:

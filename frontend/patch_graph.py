@@ -11,6 +11,8 @@ import numpy as np
 
 from dinovo_slam.types import FactorBatch
 
+from .geometry_np import inv_pose
+
 
 def _append(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([a, b.astype(a.dtype)], axis=0)
@@ -94,8 +96,16 @@ class PatchGraph:
         self.e_xy, self.e_w = self.e_xy[keep], self.e_w[keep]
 
     # --- freezing ----------------------------------------------------------------------------------
-    def freeze_hosts(self, hosts: list[int], pose_wc: dict[int, np.ndarray]) -> FactorBatch:
-        """Hand the patches of `hosts` and all their edges over as one FactorBatch and forget them."""
+    def pose_wc(self, frame_id: int) -> np.ndarray:
+        """T_wc of a live or retired keyframe."""
+        T = self.pose_cw.get(frame_id)
+        return inv_pose(self.retired_cw[frame_id] if T is None else T)
+
+    def freeze_hosts(self, hosts: list[int], pose_wc: dict[int, np.ndarray] | None = None) -> FactorBatch:
+        """Hand the patches of `hosts` and all their edges over as one FactorBatch and forget them.
+
+        Pose guesses are the graph's own estimates of the frames the batch touches, unless `pose_wc` is given.
+        """
         sel = np.isin(self.p_host, hosts)
         ids = self.p_id[sel]
         esel = np.isin(self.e_patch, ids)
@@ -107,7 +117,8 @@ class PatchGraph:
             target_xy=self.e_xy[esel].copy(), weight=self.e_w[esel].copy(),
             new_patch_ids=ids.copy(), new_patch_host=self.p_host[sel].copy(), new_patch_xy=self.p_xy[sel].copy(),
             new_patch_inv_depth=self.p_invd[sel].copy(), new_patch_rgb=self.p_rgb[sel].copy(),
-            pose_guesses_wc={f: pose_wc[f] for f in frames if f in pose_wc},
+            pose_guesses_wc=({f: pose_wc[f] for f in frames if f in pose_wc} if pose_wc is not None
+                             else {f: self.pose_wc(f) for f in frames}),
         )
         self.delete_patches(ids)
         return batch
