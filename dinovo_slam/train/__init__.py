@@ -1,0 +1,1 @@
+"""Training the learned frontend: clips with ground truth, augmentation, induced flow targets, the loop."""
