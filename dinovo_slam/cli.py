@@ -116,6 +116,25 @@ def demo(
     typer.echo(json.dumps(summary, indent=2))
 
 
+@app.command()
+def train(
+    config: ConfigOpt = "train",
+    set_: SetOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output folder (default train.out)")] = None,
+    resume: Annotated[Optional[Path], typer.Option("--resume", help="training checkpoint (default OUT/last.pt "
+                                                                    "when present)")] = None,
+    steps: Annotated[Optional[int], typer.Option("--steps", min=1, help="stop after this many more steps")] = None,
+) -> None:
+    """Train the learned frontend (several GPUs: torchrun --nproc_per_node N -m dinovo_slam.cli train ...)."""
+    from .config import load_config
+    from .train.run import run_training
+
+    _setup_logging(False)
+    cfg = load_config(config, list(set_ or []))
+    result = run_training(cfg, out, resume, max_steps=steps)
+    typer.echo(f"trained to step {result.steps} in {result.wall_s:.0f} s; weights: {result.out_dir / 'weights.pt'}")
+
+
 def main() -> None:
     """Console entry point: package errors print one clear line and exit 2."""
     try:

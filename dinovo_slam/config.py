@@ -39,7 +39,11 @@ class DataConfig(Section):
 
 class FrontendConfig(Section):
     kind: Literal["classical", "dinovo", "dpvo"] = "classical"
-    weights: str | None = None
+    weights: str | None = Field(None, description="learned frontends: a checkpoint file (ours, Depth Anything v2 "
+                                "ViT-S after training, DPVO's dpvo.pth), or `random` for an untrained network "
+                                "(tests and benchmarks only); none = an error naming the options")
+    net: Literal["vits14", "tiny"] = Field("vits14", description="architecture of a `random` dinovo network "
+                                            "(tiny: the reduced ViT for tests); checkpoints carry their own")
     patches_per_frame: int = Field(100, ge=4, le=2048)
     patch_size: int = Field(3, ge=1, le=9)
     selector: Literal["adaptive", "random", "grid"] = "adaptive"
@@ -98,7 +102,16 @@ class LoopConfig(Section):
     min_inliers: int = Field(30, ge=3)
     ransac_iters: int = Field(400, ge=1)
     ransac_thresh: float = Field(0.1, gt=0.0)
-    vocabulary: str | None = None
+    vocabulary: str | None = Field(None, description="ORB vocabulary (.npz from `dinovo vocab`); null = shipped")
+    loop_cooldown: int = Field(5, ge=0, description="keyframes after a classical loop before the next")
+    max_drift_fraction: float = Field(
+        0.1, gt=0.0, description="a loop may move its frames by at most this fraction of the path between them")
+    max_drift_deg: float = Field(10.0, gt=0.0, description="a loop may turn its frames by at most this")
+    max_scale_drift: float = Field(1.5, gt=1.0, description="a loop's Sim(3) scale must lie in [1/x, x]")
+    proximity_max_edges: int = Field(3000, ge=1, description="proximity edges inserted per update (bounds "
+                                                            "its iSAM2 cost)")
+    proximity_max_pairs: int = Field(8, ge=1, description="frame pairs linked per proximity round")
+    proximity_lookback: int = Field(1000, ge=1, description="frames back the proximity search reaches")
 
 
 class OutputConfig(Section):
@@ -129,6 +142,22 @@ class TrainConfig(Section):
     structure_only_steps: int = Field(1000, ge=0)
     checkpoint_every: int = Field(1000, ge=1)
     out: str = "checkpoints"
+    # what is trained: a reduced network for this CPU (tiny) or the paper's (vits14, started from init_weights)
+    backbone: Literal["tiny", "vits14"] = "tiny"
+    freeze_backbone: bool = Field(True, description="the paper freezes the ViT; a randomly initialised tiny ViT "
+                                                    "may be trained (train_cpu.yaml)")
+    init_weights: str | None = Field(None, description="depth_anything_v2_vits.pth (backbone + depth head) or a "
+                                                       "dinovo-slam checkpoint to start from")
+    synthetic: list[str] = Field(default_factory=list,
+                                 description="synthetic training sequences WORLD:FRAMES:SEED (rendered once, cached)")
+    synthetic_size: tuple[int, int] = Field((320, 96), description="width, height of the synthetic renders")
+    crop: tuple[int, int] | None = Field(None, description="random crop height, width (None: full image)")
+    augment: bool = True
+    patches_per_frame: int = Field(96, ge=4, le=1024)
+    edge_radius: int = Field(6, ge=1, le=32, description="edges to frames within this many of the patch's host")
+    init_frames: int = Field(8, ge=2, le=64)
+    log_every: int = Field(10, ge=1)
+    tensorboard: bool = True
 
 
 class Config(Section):

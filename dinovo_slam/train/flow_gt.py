@@ -16,6 +16,8 @@ def induced_flow(xy: Tensor, depth: Tensor, T_i_wc: Tensor, T_j_wc: Tensor, K: T
                  depth_j: Tensor | None = None, occlusion_tol: float = 0.05) -> tuple[Tensor, Tensor]:
     """Where pixels `xy` (N,2) of frame i with depths `depth` (N,) land in frame j: (N,2) pixels, (N,) valid.
 
+    The poses are T_wc (4,4) shared by all pixels, or (N,4,4), one pair per pixel.
+
     With `depth_j` (H,W), a point whose depth in j disagrees with the map by more than `occlusion_tol`
     (relative) at the landing pixel is marked invalid (occluded or leaving the image).
     """
@@ -23,7 +25,7 @@ def induced_flow(xy: Tensor, depth: Tensor, T_i_wc: Tensor, T_j_wc: Tensor, K: T
     rays = torch.stack([(xy[:, 0] - cx) / fx, (xy[:, 1] - cy) / fy, torch.ones_like(depth)], dim=-1)
     X_i = rays * depth[:, None]
     T_ji = torch.linalg.inv(T_j_wc) @ T_i_wc
-    X_j = X_i @ T_ji[:3, :3].T + T_ji[:3, 3]
+    X_j = (T_ji[..., :3, :3] @ X_i[..., None])[..., 0] + T_ji[..., :3, 3]  # poses (4,4) or one per point
     z = X_j[:, 2]
     valid = (depth > 0) & (z > MIN_DEPTH)
     zs = torch.where(valid, z, torch.ones_like(z))

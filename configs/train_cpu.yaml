@@ -1,0 +1,22 @@
+# The reduced network trained on this project's synthetic worlds on a CPU (what the shipped checkpoint uses):
+# a tiny ViT + DPT (NetConfig backbone "tiny"), short clips, few patches and update steps.
+base: train
+runtime:
+  threads: 0
+train:
+  backbone: tiny
+  freeze_backbone: false   # no pretrained weights exist for the tiny ViT: it learns with the heads
+  init_weights: null
+  synthetic: ["driving_loop:300:11", "aliasing:300:12", "driving_loop:300:13"]
+  synthetic_size: [320, 96]
+  steps: 3000
+  lr: 3.0e-4
+  clip_length: 7
+  update_steps: 8
+  patches_per_frame: 32
+  edge_radius: 3
+  init_frames: 4
+  freeze_prior_head_steps: 300
+  structure_only_steps: 100
+  checkpoint_every: 100
+  log_every: 10

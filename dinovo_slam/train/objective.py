@@ -1,0 +1,221 @@
+"""The training objective of DINO-VO on one clip: the frontend unrolled, then pose, flow and prior-weight losses.
+
+The unrolled frontend is DPVO's training graph: patches chosen grid-random on every frame, edges from each
+patch to the frames within `edge_radius` of its host, poses started at the second frame's pose (the first two
+are fixed at the ground truth, which also fixes the scale), inverse depths at 0.5 (the paper's
+initialisation); frames join one per iteration after the first `init_frames`. Each iteration: correlation ->
+update operator (flow correction, weight) -> two Gauss-Newton steps of the differentiable bundle adjustment.
+
+Losses (weights 10 / 0.1 / 10 in the paper), each iteration weighted by gamma^(iterations - 1 - k):
+- pose: geodesic error (translation + rotation) of the relative poses of all active frame pairs (clamped);
+- flow: distance of every edge's reprojected patch centre from the ground-truth correspondence (poses and depth
+  give it), where the point is visible in the target;
+- prior weight (distillation): the prior head at each patch against the posterior weights the update operator
+  gives the patch's projections into its neighbouring frames (host +- 1) at the last iteration; patches with no
+  such edge (zero weight) are dropped, and of the patches whose target is below 0.1, one tenth is kept as
+  negatives.
+Before `structure_only_steps` every pose is the ground truth and fixed: only structure (depth) is learnt and
+there is no pose loss (DPVO's first training phase).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..frontend.ba import bundle_adjust
+from ..frontend.correlation import patch_features, pyramid, correlation
+from ..frontend.lie import se3_inv, se3_log
+from ..frontend.projective import transform_and_project, unproject_patches
+from ..frontend.selector import select_patches
+from .clips import Clip
+from .flow_gt import induced_flow
+
+STRIDE = 4  # feature maps are at 1/4 resolution
+SCENE_MEDIAN_DEPTH = 2.0  # clips are rescaled so that frame 0's median depth is this (inverse depth 0.5)
+INIT_INV_DEPTH = 0.5  # the paper: every patch at inverse depth 0.5 during initialisation
+MAX_FLOW_ERROR = 32.0  # feature-map pixels; larger flow errors are clamped (a lost patch must not dominate)
+MAX_POSE_ERROR = 1.0  # per frame pair, metres (normalised scene) + radians
+NEGATIVE_FRACTION = 0.1  # of the low-weight distillation targets, this fraction is kept
+LOW_WEIGHT = 0.1
+
+
+@dataclass
+class ObjectiveConfig:
+    patches_per_frame: int = 96
+    selector_cell: int = 8
+    edge_radius: int = 6  # edges from a patch to frames within this many frames of its host
+    init_frames: int = 8
+    iterations: int = 18
+    ba_iters: int = 2
+    gamma: float = 0.9
+    pose_weight: float = 10.0
+    flow_weight: float = 0.1
+    prior_weight_weight: float = 10.0
+    structure_only_steps: int = 1000
+
+
+def _patch_grid(P: int, like: Tensor) -> Tensor:
+    r = P // 2
+    d = torch.arange(-r, P - r, dtype=like.dtype, device=like.device)
+    gy, gx = torch.meshgrid(d, d, indexing="ij")
+    return torch.stack([gx, gy], dim=-1)  # (P, P, 2): row a, column b
+
+
+def _project_grid(poses_cw: Tensor, xy: Tensor, invd: Tensor, K: Tensor, ii: Tensor, jj: Tensor, kk: Tensor,
+                  P: int) -> Tensor:
+    """(E, P, P, 2): every pixel of each edge's patch (one inverse depth per patch) in the edge's target."""
+    grid = _patch_grid(P, xy)
+    E = kk.numel()
+    pix = (xy[kk][:, None, None, :] + grid).reshape(-1, 2)
+    Pts = unproject_patches(pix, invd[kk].repeat_interleave(P * P), K)
+    rep = lambda t: t.repeat_interleave(P * P)  # noqa: E731
+    idx = torch.arange(E * P * P, device=xy.device)
+    coords, _, _ = transform_and_project(poses_cw, Pts, K, rep(ii), rep(jj), idx)
+    return coords.reshape(E, P, P, 2)
+
+
+def _pose_error(poses_cw: Tensor, gt_cw: Tensor, n: int) -> Tensor:
+    """Mean geodesic error (metres + radians) of the relative poses of all pairs among the first n frames."""
+    i, j = torch.triu_indices(n, n, offset=1, device=poses_cw.device)
+    rel = poses_cw[j] @ se3_inv(poses_cw[i])
+    rel_gt = gt_cw[j] @ se3_inv(gt_cw[i])
+    xi = se3_log(se3_inv(rel_gt) @ rel)
+    # clamped per pair: a diverged estimate early in training must not drown the rest of the signal
+    return (xi[:, :3].norm(dim=-1) + xi[:, 3:].norm(dim=-1)).clamp(max=MAX_POSE_ERROR).mean()
+
+
+def _edges(host: Tensor, n: int, radius: int, start: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+    """Edges (ii, jj, kk) of patches hosted in frames < n to frames < n within `radius`, with target >= start
+    or host >= start (the ones a new frame adds)."""
+    frames = torch.arange(n, device=host.device)
+    kk, jj = torch.meshgrid(torch.arange(host.numel(), device=host.device), frames, indexing="ij")
+    kk, jj = kk.flatten(), jj.flatten()
+    ii = host[kk]
+    keep = (ii < n) & (ii != jj) & ((ii - jj).abs() <= radius) & ((jj >= start) | (ii >= start))
+    return ii[keep], jj[keep], kk[keep]
+
+
+def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
+              generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
+    model = net.module if hasattr(net, "module") else net
+    device = next(model.parameters()).device
+    images = clip.images.to(device)
+    T = images.shape[0]
+    feats = model.extract(images)
+    fmap, cmap = feats.fmap, feats.cmap
+    h, w = fmap.shape[-2:]
+    P = model.net_config.patch_size
+
+    # scale normalisation: monocular scale is arbitrary; this keeps depths near the 0.5 initialisation
+    depths = clip.depths.to(device).double()
+    valid_d = depths[0] > 0
+    s = SCENE_MEDIAN_DEPTH / depths[0][valid_d].median() if valid_d.any() else depths.new_tensor(1.0)
+    depths = depths * s
+    gt_wc = clip.poses_wc.to(device).double().clone()
+    gt_wc[:, :3, 3] *= s
+    gt_cw = se3_inv(gt_wc)
+    K = clip.intrinsics.to(device).double()
+    K4 = torch.stack([K[0] / STRIDE, K[1] / STRIDE, (K[2] + 0.5) / STRIDE - 0.5, (K[3] + 0.5) / STRIDE - 0.5])
+
+    # patches: grid-random over map pixels with ground-truth depth (training mode of the selector)
+    xy_l, host_l = [], []
+    depth_small = torch.nn.functional.max_pool2d(-depths[:, None].float(), STRIDE)[:, 0] < 0  # any depth>0
+    prior_map = feats.prior if feats.prior is not None else torch.ones_like(fmap[:, :1])
+    for f in range(T):
+        xy = select_patches(prior_map[f, 0].detach().float(), cfg.patches_per_frame, cfg.selector_cell, "grid",
+                            stride=1, valid=depth_small[f], generator=generator)
+        xy_l.append(xy.round())
+        host_l.append(torch.full((xy.shape[0],), f, dtype=torch.long))
+    xy = torch.cat(xy_l).to(device).double()
+    host = torch.cat(host_l).to(device)
+    M = xy.shape[0]
+    ix, iy = xy[:, 0].long(), xy[:, 1].long()
+    gmap = patch_features(fmap, host, xy, P)
+    inp = cmap[host, :, iy, ix]
+    prior_pred = feats.prior[host, 0, iy, ix] if feats.prior is not None else None
+    levels = pyramid(fmap)
+
+    # ground-truth depth of every patch centre (nearest full-resolution pixel)
+    full_xy = (xy + 0.5) * STRIDE - 0.5
+    H, W = depths.shape[1:]
+    d_gt = depths[host, full_xy[:, 1].round().long().clamp(0, H - 1), full_xy[:, 0].round().long().clamp(0, W - 1)]
+
+    structure_only = step < cfg.structure_only_steps
+    poses = gt_cw.clone()
+    if not structure_only:
+        poses[2:] = gt_cw[1]
+    invd = torch.full((M,), INIT_INV_DEPTH, dtype=torch.float64, device=device)
+    n = min(cfg.init_frames, T)
+    ii, jj, kk = _edges(host, n, cfg.edge_radius)
+    hidden = torch.zeros(ii.numel(), model.update.dim, device=device, dtype=inp.dtype)
+
+    flow_losses, pose_losses, weights_last = [], [], None
+    for it in range(cfg.iterations):
+        if it >= 1 and n < T:  # a new frame joins, its pose starts at the previous frame's estimate
+            poses = torch.cat([poses[:n], poses[n - 1:n], poses[n + 1:]]) if not structure_only else poses
+            n += 1
+            ni, nj, nk = _edges(host, n, cfg.edge_radius, start=n - 1)
+            ii, jj, kk = torch.cat([ii, ni]), torch.cat([jj, nj]), torch.cat([kk, nk])
+            hidden = torch.cat([hidden, hidden.new_zeros(ni.numel(), hidden.shape[1])])
+        # truncated back-propagation (as RAFT does): each iteration learns from its own update and BA only,
+        # which keeps the unrolled graph small and the gradients from compounding through diverging states
+        poses, invd = poses.detach(), invd.detach()
+        coords = _project_grid(poses, xy, invd, K4, ii, jj, kk, P)
+        corr = correlation(gmap[kk], levels, coords.float(), jj)
+        hidden, delta, weight = model.update(hidden, inp[kk], corr.to(inp.dtype), ii, jj, kk)
+        centre = coords[:, P // 2, P // 2]
+        target = centre + delta.double()
+        fixed = torch.zeros(T, dtype=torch.bool, device=device)
+        fixed[:2] = True
+        if structure_only:
+            fixed[:] = True
+        active = torch.arange(T, device=device) < n
+        fixed |= ~active
+        poses, invd = bundle_adjust(poses, xy, invd, K4, ii, jj, kk, target, weight.double(), fixed,
+                                    iterations=cfg.ba_iters)
+        # flow: reprojection of the centres with the updated estimate vs the ground-truth correspondence
+        Pc = unproject_patches(xy, invd, K4)
+        est, _, _ = transform_and_project(poses, Pc, K4, ii, jj, kk)
+        gt_xy, ok = induced_flow(full_xy[kk], d_gt[kk], gt_wc[ii], gt_wc[jj], K)  # per edge, full resolution
+        ok &= d_gt[kk] > 0
+        gt_small = (gt_xy + 0.5) / STRIDE - 0.5
+        err = (est - gt_small).norm(dim=-1).clamp(max=MAX_FLOW_ERROR)
+        flow_losses.append(err[ok].mean() if ok.any() else err.sum() * 0)
+        if not structure_only:
+            pose_losses.append(_pose_error(poses, gt_cw, n))
+        weights_last = (weight, ok)
+
+    K_it = len(flow_losses)
+    decay = [cfg.gamma ** (K_it - 1 - k) for k in range(K_it)]
+    loss_flow = sum(g * l for g, l in zip(decay, flow_losses))
+    loss_pose = sum(g * l for g, l in zip(decay, pose_losses)) if pose_losses else loss_flow * 0
+    loss_pw = _prior_weight_loss(prior_pred, weights_last, ii, jj, kk, host, M, generator)
+    loss = cfg.pose_weight * loss_pose + cfg.flow_weight * loss_flow + cfg.prior_weight_weight * loss_pw
+    with torch.no_grad():
+        final_flow = float(flow_losses[-1])
+        pose_final = float(_pose_error(poses, gt_cw, T))
+    return loss, {"pose": float(loss_pose.detach()), "flow": float(loss_flow.detach()),
+                  "prior_weight": float(loss_pw.detach()),
+                  "flow_px_last": final_flow, "pose_err_last": pose_final, "edges": float(ii.numel())}
+
+
+def _prior_weight_loss(prior_pred: Tensor | None, last: tuple[Tensor, Tensor] | None, ii: Tensor, jj: Tensor,
+                       kk: Tensor, host: Tensor, M: int, generator: torch.Generator | None) -> Tensor:
+    """L_pw = mean |w_pred - w_gt| over the patches with a distillation target (see the module docstring)."""
+    if prior_pred is None or last is None:
+        return torch.zeros((), device=host.device)
+    weight, visible = last
+    w = weight.detach().mean(dim=-1).to(prior_pred.dtype) * visible.to(prior_pred.dtype)
+    near = (jj - ii).abs() == 1
+    total = torch.zeros(M, dtype=w.dtype, device=w.device).index_add(0, kk[near], w[near])
+    count = torch.zeros(M, dtype=w.dtype, device=w.device).index_add(0, kk[near], visible[near].to(w.dtype))
+    target = total / count.clamp(min=1)
+    keep = (count > 0) & (target > 0)
+    low = keep & (target < LOW_WEIGHT)
+    draw = torch.rand(M, generator=generator).to(w.device) < NEGATIVE_FRACTION
+    keep &= ~low | draw
+    if not keep.any():
+        return prior_pred.sum() * 0
+    return (prior_pred[keep] - target[keep]).abs().mean()
