@@ -1,4 +1,7 @@
 # The paper's Ours* on KITTI: proximity and classical (ORB retrieval) loop closure, Sim(3) correction.
+# Either detector can be switched off alone: --set loop.proximity=false | --set loop.classical=false.
+# DPV-SLAM's values (../shared/REFERENCE.md); the plausibility bounds (max_drift_*) reject loops whose
+# implied correction exceeds what the path between the two frames can have drifted.
 base: kitti
 loop:
   proximity: true
@@ -12,3 +15,6 @@ loop:
   min_inliers: 30
   ransac_iters: 400
   ransac_thresh: 0.1
+  vocabulary: null  # the shipped loop/data/orb_vocab_1000.npz
+  max_drift_fraction: 0.1
+  max_drift_deg: 10.0

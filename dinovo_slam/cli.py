@@ -47,6 +47,7 @@ def run(
     set_: SetOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output root (default runs/<sequence>)")] = None,
     weights: Annotated[Optional[str], typer.Option("--weights", help="frontend weights (frontend.weights)")] = None,
+    viewer: Annotated[bool, typer.Option("--viewer", help="live view with rerun (output.viewer=true)")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """SLAM on a sequence; writes a run folder with trajectories, metrics, map and plot."""
@@ -57,6 +58,8 @@ def run(
     overrides = list(set_ or [])
     if weights is not None:
         overrides.append(f"frontend.weights={weights}")
+    if viewer:
+        overrides.append("output.viewer=true")
     cfg = load_config(config, overrides)
     result = Pipeline(cfg, data, out).run()
     _print_run_summary(result)
@@ -79,6 +82,48 @@ def eval_(
     code = eval_command(estimate, ground_truth, gt_times=gt_times, est_times=est_times, json_out=json_out,
                         out_dir=out_dir)
     raise typer.Exit(code)
+
+
+@app.command("eval-suite")
+def eval_suite(
+    dataset: Annotated[str, typer.Argument(help="kitti | tum | euroc | tartanair")],
+    root: Annotated[Path, typer.Argument(help="folder holding the dataset's sequences (or one clip of one)")],
+    trials: Annotated[int, typer.Option("--trials", "-n", min=1, help="runs per sequence (seeds 0..N-1)")] = 1,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", min=1, help="parallel processes")] = 1,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output root (default runs/eval-<dataset>)")] = None,
+) -> None:
+    """Paper-style ATE table (Sim(3); mean over trials, Avg last) over the dataset's standard sequences."""
+    from .eval_suite import run_suite
+
+    _setup_logging(False)
+    result = run_suite(dataset, root, trials=trials, jobs=jobs, config=config, overrides=list(set_ or []),
+                       out=out)
+    typer.echo(result.markdown)
+    typer.echo(f"results in {result.out_dir}")
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="a run folder (or its OUT/latest link) holding map.npz")],
+    format_: Annotated[str, typer.Option("--format", "-f", help="ply | colmap")] = "ply",
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output folder (default RUN_DIR/export)")] = None,
+    voxel: Annotated[Optional[float], typer.Option("--voxel", min=0.0, help="voxel size; 0 = none; default auto")] = None,
+    no_outlier_removal: Annotated[bool, typer.Option("--no-outlier-removal")] = False,
+    renderer: Annotated[str, typer.Option("--renderer", help="auto | open3d | matplotlib (map.png)")] = "auto",
+) -> None:
+    """The run's final map: coloured PLY + camera path/frusta + PNG, or a COLMAP text model."""
+    from .export import ExportOptions, export_run
+
+    if format_ not in ("ply", "colmap"):
+        raise DinovoError(f"--format must be ply or colmap, not {format_!r}")
+    if renderer not in ("auto", "open3d", "matplotlib"):
+        raise DinovoError(f"--renderer must be auto, open3d or matplotlib, not {renderer!r}")
+    _setup_logging(False)
+    res = export_run(run_dir, format_, out, ExportOptions(voxel=voxel, remove_outliers=not no_outlier_removal,
+                                                          renderer=renderer))  # type: ignore[arg-type]
+    typer.echo(json.dumps(res.summary(), indent=2))
 
 
 @app.command()
@@ -114,6 +159,20 @@ def demo(
     _setup_logging(False)
     summary = run_demo(out, frames=frames, seed=seed)
     typer.echo(json.dumps(summary, indent=2))
+
+
+@app.command()
+def vocab(
+    paths: Annotated[list[Path], typer.Argument(help="images or folders of images, then the output file")],
+    words: Annotated[int, typer.Option("--words", "-k", min=2, help="vocabulary size (k-means clusters)")] = 1000,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+) -> None:
+    """Build an ORB bag-of-words vocabulary (k-means) for classical loop closure: IMAGES... OUT."""
+    from .loop.vocabulary import build_vocabulary_from_files
+
+    if len(paths) < 2:
+        raise DinovoError("dinovo vocab needs at least one image (or folder) and the output file")
+    typer.echo(f"wrote {build_vocabulary_from_files(paths[:-1], paths[-1], words=words, seed=seed)}")
 
 
 @app.command()

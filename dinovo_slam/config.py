@@ -118,7 +118,9 @@ class OutputConfig(Section):
     dir: str | None = Field(None, description="default: runs/<sequence name>")
     save_map: bool = True
     save_plot: bool = True
-    viewer: bool = False
+    viewer: bool = Field(False, description="live view with rerun (the optional extra dinovo-slam[viewer])")
+    viewer_save: str | None = Field(None, description="with viewer on: write the view to this .rrd file "
+                                                      "instead of spawning the rerun viewer (headless use)")
 
 
 class RuntimeConfig(Section):

@@ -1,13 +1,24 @@
-"""`dinovo demo`: the embedded default end to end (synthetic driving loop -> SLAM -> ATE)."""
+"""`dinovo demo`: the embedded default end to end.
+
+Renders the synthetic driving loop once (cached under OUT/worlds), runs it without loop closure (the
+`kitti` preset, the paper's "Ours") and with it (`kitti_loop`, "Ours*"), and prints both ATEs and where
+each run folder's map.ply and trajectory.png are.
+"""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 from typing import Any
 
 from .config import load_config
 from .pipeline import Pipeline
 from .progress import ProgressCallback
+
+log = logging.getLogger("dinovo_slam.demo")
+
+DEMO_WORLD = "driving_loop"
+DEMO_RUNS = (("without loop closure", "kitti"), ("with loop closure", "kitti_loop"))
 
 
 def render_cached(world: str, root: Path, frames: int, seed: int) -> Path:
@@ -28,15 +39,41 @@ def render_cached(world: str, root: Path, frames: int, seed: int) -> Path:
         bar.close()
 
 
-def run_demo(out: Path, frames: int = 600, seed: int = 0, show_progress: bool | None = None) -> dict[str, Any]:
-    seq = render_cached("driving_loop", Path(out) / "worlds", frames, seed)
-    cfg = load_config("default", [f"runtime.seed={seed}"])
-    result = Pipeline(cfg, seq, Path(out) / "runs", show_progress=show_progress).run()
+def _run_one(label: str, preset: str, seq: Path, out: Path, seed: int, overrides: list[str],
+             show_progress: bool | None) -> dict[str, Any]:
+    cfg = load_config(preset, [f"runtime.seed={seed}", *overrides])
+    try:
+        result = Pipeline(cfg, seq, out / preset, show_progress=show_progress).run()
+    except Exception as exc:  # noqa: BLE001 - the other run's result is still worth showing
+        log.error("demo run %s (%s) failed: %s", label, preset, exc)
+        return {"label": label, "preset": preset, "status": "failed", "error": str(exc), "ate_rmse_m": None}
     m = result.metrics
-    summary = {"run_dir": str(result.run_dir), "frames": m.get("frames"), "fps": round(m.get("fps", 0.0), 2),
-               "ate_rmse_m": m.get("ate_rmse_m"), "path_length_m": m.get("path_length_m"),
-               "ate_percent_of_path": m.get("ate_percent_of_path"),
-               "map": str(result.run_dir / "map.ply"), "plot": str(result.run_dir / "trajectory.png")}
-    if m.get("ate_rmse_m") is not None:
-        print(f"ATE RMSE: {m['ate_rmse_m']:.6f} m (no loop closure; path {m['path_length_m']:.1f} m)")
-    return summary
+    return {"label": label, "preset": preset, "status": result.status, "run_dir": str(result.run_dir),
+            "frames": m.get("frames"), "fps": round(m.get("fps", 0.0), 2), "ate_rmse_m": m.get("ate_rmse_m"),
+            "path_length_m": m.get("path_length_m"), "ate_percent_of_path": m.get("ate_percent_of_path"),
+            "loop_closures": m.get("loop_closures"),
+            "map": str(result.run_dir / "map.ply") if (result.run_dir / "map.ply").is_file() else None,
+            "plot": str(result.run_dir / "trajectory.png") if (result.run_dir / "trajectory.png").is_file()
+            else None}
+
+
+def run_demo(out: Path, frames: int = 600, seed: int = 0, show_progress: bool | None = None,
+             overrides: list[str] | None = None, printer=print) -> dict[str, Any]:
+    """Render (cached), run both presets, print the comparison; returns the summary."""
+    out = Path(out)
+    seq = render_cached(DEMO_WORLD, out / "worlds", frames, seed)
+    runs = [_run_one(label, preset, seq, out / "runs", seed, list(overrides or []), show_progress)
+            for label, preset in DEMO_RUNS]
+    for r in runs:
+        ate = r.get("ate_rmse_m")
+        head = f"ATE RMSE {r['label']} ({r['preset']}): "
+        if ate is None:
+            printer(head + f"x ({r.get('error') or 'no Sim(3) ATE'})")
+        else:
+            printer(head + f"{ate:.3f} m over {r['path_length_m']:.1f} m of path ({r['ate_percent_of_path']:.2f}%)")
+        if r.get("run_dir"):
+            printer(f"  run folder {r['run_dir']}  map: {r.get('map')}  plot: {r.get('plot')}")
+    base, loop = (r.get("ate_rmse_m") for r in runs)
+    if base is not None and loop is not None and base > 0:
+        printer(f"loop closure changes the ATE by {100.0 * (loop - base) / base:+.1f}%")
+    return {"sequence": str(seq), "frames": frames, "seed": seed, "runs": runs}

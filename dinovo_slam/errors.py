@@ -19,3 +19,7 @@ class TrajectoryError(DinovoError):
 
 class WeightsError(DinovoError):
     """Model weights are missing, foreign, truncated or do not fit the architecture."""
+
+
+class EstimateError(DinovoError):
+    """An estimate (frontend pose, patch depth, backend pose or point) is NaN or infinite; names the frame."""

@@ -1,9 +1,23 @@
-"""Point-cloud files: a coloured PLY written with numpy alone (binary little-endian)."""
+"""Map files: a coloured PLY written with numpy alone (binary little-endian), and `map.npz`, the run
+folder's record of the backend's final map (keyframe poses, intrinsics, points, colours, observations)
+from which `dinovo export` builds point clouds and COLMAP models.
+"""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .errors import DinovoError
+from .types import Estimate, FactorBatch, Intrinsics
+
+MAP_FILE = "map.npz"
+MAP_FORMAT_VERSION = 1
+
+
+class MapFileError(DinovoError):
+    """A map file is missing, truncated or of an unknown format."""
 
 
 def write_ply(path: Path, points: np.ndarray, rgb: np.ndarray | None = None) -> Path:
@@ -30,3 +44,116 @@ def write_ply(path: Path, points: np.ndarray, rgb: np.ndarray | None = None) -> 
         fh.write(data.tobytes())
     tmp.replace(path)
     return Path(path)
+
+
+@dataclass
+class MapData:
+    """The final map of a run. Observation m sees point `obs_point[m]` in keyframe `obs_frame[m]` at
+    pixel `obs_xy[m]` (the host observation included); only points and frames of the estimate appear."""
+
+    frame_ids: np.ndarray  # (K,) int64
+    poses_wc: np.ndarray  # (K, 4, 4)
+    intrinsics: np.ndarray  # (4,) fx fy cx cy
+    image_size: np.ndarray  # (2,) width height
+    point_ids: np.ndarray  # (P,) int64
+    points_w: np.ndarray  # (P, 3)
+    colors: np.ndarray  # (P, 3) uint8
+    obs_point: np.ndarray  # (M,) int64
+    obs_frame: np.ndarray  # (M,) int64
+    obs_xy: np.ndarray  # (M, 2) float32
+
+    @property
+    def num_points(self) -> int:
+        return int(self.point_ids.shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frame_ids.shape[0])
+
+
+class ObservationLog:
+    """Collects, batch by batch, which patch was observed where (the backend keeps no such list).
+
+    Edges below `min_weight` are left out, as the backend leaves them out of its graph. Stored compactly
+    (int32 / float32): a full KITTI sequence has millions of edges.
+    """
+
+    def __init__(self, min_weight: float = 0.0) -> None:
+        self.min_weight = float(min_weight)
+        self._point: list[np.ndarray] = []
+        self._frame: list[np.ndarray] = []
+        self._xy: list[np.ndarray] = []
+
+    def add(self, batch: FactorBatch) -> None:
+        keep = batch.weight.min(axis=1) >= self.min_weight if batch.num_edges else np.zeros(0, bool)
+        self._append(batch.patch_ids[keep], batch.target_frame[keep], batch.target_xy[keep])
+        self._append(batch.new_patch_ids, batch.new_patch_host, batch.new_patch_xy)  # host observations
+
+    def _append(self, point: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> None:
+        if point.size:
+            self._point.append(np.asarray(point, np.int64))
+            self._frame.append(np.asarray(frame, np.int64))
+            self._xy.append(np.asarray(xy, np.float32).reshape(-1, 2))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self._point:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        point, frame, xy = np.concatenate(self._point), np.concatenate(self._frame), np.concatenate(self._xy)
+        # one observation per (point, frame): a host edge and the host observation coincide
+        _, first = np.unique(np.stack([point, frame], axis=1), axis=0, return_index=True)
+        first = np.sort(first)
+        return point[first], frame[first], xy[first]
+
+
+def merge_estimates(estimates: list[Estimate]) -> Estimate:
+    """One estimate from the disjoint map segments of a run (frames and patch ids never repeat)."""
+    poses: dict[int, np.ndarray] = {}
+    for e in estimates:
+        poses.update(e.poses_wc)
+    return Estimate(poses, np.concatenate([e.points_w.reshape(-1, 3) for e in estimates]),
+                    np.concatenate([np.asarray(e.point_ids, np.int64) for e in estimates]),
+                    np.concatenate([np.asarray(e.point_rgb, np.uint8).reshape(-1, 3) for e in estimates]))
+
+
+def build_map(est: Estimate, intrinsics: Intrinsics, image_size: tuple[int, int],
+              observations: ObservationLog) -> MapData:
+    """The map of a backend estimate; observations of points or frames it does not hold are dropped."""
+    frame_ids = np.array(sorted(est.poses_wc), dtype=np.int64)
+    poses = np.stack([est.poses_wc[int(f)] for f in frame_ids]) if frame_ids.size else np.zeros((0, 4, 4))
+    finite = np.isfinite(est.points_w).all(axis=1)
+    point_ids = np.asarray(est.point_ids, np.int64)[finite]
+    obs_point, obs_frame, obs_xy = observations.arrays()
+    keep = np.isin(obs_point, point_ids) & np.isin(obs_frame, frame_ids)
+    return MapData(frame_ids, poses, intrinsics.as_array(), np.asarray(image_size, np.int64), point_ids,
+                   np.asarray(est.points_w, np.float64)[finite], np.asarray(est.point_rgb, np.uint8)[finite],
+                   obs_point[keep], obs_frame[keep], obs_xy[keep])
+
+
+def save_map(path: Path, m: MapData) -> Path:
+    """Write `map.npz` atomically (temp file + rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, version=np.int64(MAP_FORMAT_VERSION), frame_ids=m.frame_ids, poses_wc=m.poses_wc,
+                        intrinsics=m.intrinsics, image_size=m.image_size, point_ids=m.point_ids,
+                        points_w=m.points_w, colors=m.colors, obs_point=m.obs_point, obs_frame=m.obs_frame,
+                        obs_xy=m.obs_xy)
+    tmp.replace(path)
+    return path
+
+
+def load_map(path: Path) -> MapData:
+    path = Path(path)
+    if path.is_dir():
+        path = path / MAP_FILE
+    if not path.is_file():
+        raise MapFileError(f"map file not found: {path} (runs write it when output.save_map is true and the "
+                           "backend is enabled)")
+    try:
+        with np.load(path) as z:
+            version = int(z["version"])
+            if version != MAP_FORMAT_VERSION:
+                raise MapFileError(f"{path}: map format version {version}, this version reads "
+                                   f"{MAP_FORMAT_VERSION}")
+            return MapData(**{k: z[k] for k in MapData.__dataclass_fields__})
+    except (OSError, ValueError, KeyError) as exc:
+        raise MapFileError(f"{path}: not a readable map file ({exc})") from exc

@@ -82,6 +82,8 @@ class Pipeline:
         # built before the run folder: missing weights or a bad device leave no empty run behind
         self.frontend = self._build_frontend()
         self.backend = self._build_backend()
+        self.viewer = self._build_viewer()
+        self.loop = self._build_loop()
         self.run_dir = create_run_folder(self.out or cfg.output.dir or Path("runs") / self.sequence.name)
         self._log_handler = attach_log_file(self.run_dir)
         logging.getLogger("evo").setLevel(logging.WARNING)
@@ -91,6 +93,7 @@ class Pipeline:
         self.gt: dict[int, np.ndarray] = {}
         self.skipped: list[int] = []
         self.feedbacks = 0
+        self._start_map_record()
         self.status, self.error = "ok", None
         self.t_start = time.perf_counter()
         try:
@@ -122,6 +125,30 @@ class Pipeline:
 
         return IsamBackend(self.cfg.backend, self.sequence.intrinsics)
 
+    # --- loop closure (dinovo_slam.loop): observe frames and batches, correct after backend updates ----------
+    def _build_loop(self):
+        from .loop import build_loop_closer
+
+        solver = None
+        if self.cfg.loop.classical and self.cfg.backend.enabled:
+            from .backend.pose_graph import optimize_pose_graph as solver
+        loop_cfg = self.cfg.loop if self.cfg.backend.enabled else self.cfg.loop.model_copy(
+            update={"classical": False, "proximity": False})  # loops act on the backend's map
+        flow = getattr(self.frontend, "flow_estimator", None)
+        return build_loop_closer(loop_cfg, self.sequence.intrinsics, self.cfg.runtime.seed, solver,
+                                 flow() if callable(flow) else None)
+
+    def _close_loops(self, batch: FactorBatch) -> None:
+        """Hand the batch to the loop module, then let it close loops on the keyframes now in the backend
+        (a correction re-seeds the backend and moves the frontend window)."""
+        self.loop.observe_batch(batch)
+        self.loop.after_update(self.backend, self.frontend)
+
+    def _report_loops(self, metrics: dict[str, Any]) -> None:
+        if self.loop.enabled:
+            metrics["loop_closures"] = self.loop.summary(metrics.get("sim3_scale"))
+            metrics["loop_stats"] = self.loop.stats()
+
     def _process_frames(self) -> None:
         try:
             total: int | None = len(self.sequence)
@@ -138,12 +165,22 @@ class Pipeline:
         self.timestamps[frame.index] = frame.timestamp
         if frame.pose_wc is not None:
             self.gt[frame.index] = frame.pose_wc
-        self._hand_over(self.frontend.track(frame))
+        self.current_frame = frame.index
+        self.image_size = self.image_size or (frame.image.shape[1], frame.image.shape[0])
+        self.loop.observe_frame(frame)
+        batch = self.frontend.track(frame)
+        self._check_frontend_finite(frame.index, batch)
+        self.viewer.on_frame(frame, self.frontend, self.backend)
+        self._hand_over(batch)
+        self._follow_reinitialisation()
 
     def _hand_over(self, batch: FactorBatch) -> None:
         if self.backend is None or batch.num_edges == 0:
             return
         self.backend.add(batch)
+        self._record_map(batch)
+        self._check_backend_finite(batch)
+        self._close_loops(batch)
         if self.cfg.backend.feedback and not self.cfg.backend.asynchronous:
             self._feed_back()
 
@@ -174,7 +211,8 @@ class Pipeline:
             return None
         try:
             self.backend.flush()
-            return {f: self.backend.pose_wc(f) for f in self.backend.frame_ids()}
+            current = {f: self.backend.pose_wc(f) for f in self.backend.frame_ids()}
+            return {**self._segment_poses, **current}
         except Exception as exc:  # noqa: BLE001 - fall back to the frontend's own estimate
             log.error("backend estimate unavailable (%s); using the frontend's poses", exc)
             return None
@@ -204,6 +242,7 @@ class Pipeline:
             metrics["initialized"] = bool(fstats.get("initialized", True))
             metrics["keyframes"] = len(self.frontend.keyframe_poses_wc())
             metrics["frontend_stats"] = fstats
+            metrics["tracking_lost"] = self._tracking_lost(fstats)
             if self.backend is not None:
                 metrics["backend_stats"] = self.backend.stats()
             if not metrics["initialized"]:
@@ -213,6 +252,7 @@ class Pipeline:
                 write_tum(self.run_dir / "trajectory_tum.txt", traj)
                 write_kitti(self.run_dir / "trajectory_kitti.txt", traj)
                 metrics.update(self._evaluate(traj))
+            self._report_loops(metrics)
             if self.cfg.output.save_map:
                 self._write_map()
         except Exception as exc:  # noqa: BLE001 - metrics.json must still be written
@@ -251,14 +291,90 @@ class Pipeline:
     def _write_map(self) -> None:
         if self.backend is None:
             return
-        est = self.backend.estimate()
+        from .map_io import MAP_FILE, build_map, merge_estimates, save_map, write_ply
+
+        est = merge_estimates([*self._segment_maps, self.backend.estimate()])
         if est.points_w.shape[0] == 0:
             return
-        from .map_io import write_ply
 
         write_ply(self.run_dir / "map.ply", est.points_w, est.point_rgb)
+        if self.image_size is not None:  # map.npz: what `dinovo export` builds its files from
+            save_map(self.run_dir / MAP_FILE, build_map(est, self.sequence.intrinsics, self.image_size,
+                                                        self.observations))
+
+    # --- map record, finiteness guards, live view, tracking loss (tools around the core) -------------
+    def _start_map_record(self) -> None:
+        from .map_io import ObservationLog
+
+        self.observations = ObservationLog(self.cfg.backend.min_weight)
+        self._segment_poses: dict[int, np.ndarray] = {}  # final poses of map segments before a tracking loss
+        self._segment_maps: list = []  # their final estimates (for map.ply / map.npz)
+        self._reinitialisations = 0
+        self.image_size: tuple[int, int] | None = None
+        self.current_frame: int | None = None
+
+    def _record_map(self, batch: FactorBatch) -> None:
+        if self.cfg.output.save_map:
+            self.observations.add(batch)
+
+    def _build_viewer(self):
+        from .viewer import build_viewer
+
+        return build_viewer(self.cfg.output.viewer, save=self.cfg.output.viewer_save)
+
+    def _check_frontend_finite(self, index: int, batch: FactorBatch) -> None:
+        """NaN/inf out of the frontend stops the run here, naming the frame (not later, in the backend)."""
+        from .errors import EstimateError
+
+        for f, T in self.frontend.window_poses_wc().items():
+            if not np.isfinite(T).all():
+                raise EstimateError(f"frame {index}: the frontend's pose of keyframe {f} is not finite")
+        for name in ("target_xy", "weight", "new_patch_xy", "new_patch_inv_depth"):
+            if not np.isfinite(getattr(batch, name)).all():
+                raise EstimateError(f"frame {index}: the frontend's {name.replace('_', ' ')} is not finite")
+        for f, T in batch.pose_guesses_wc.items():
+            if not np.isfinite(T).all():
+                raise EstimateError(f"frame {index}: the frontend's pose guess of keyframe {f} is not finite")
+
+    def _check_backend_finite(self, batch: FactorBatch) -> None:
+        """The backend's poses of the frames a batch touched must stay finite (checked after each add)."""
+        if self.cfg.backend.asynchronous:  # reading back would wait for the worker: checked at the end
+            return
+        from .errors import EstimateError
+
+        frames = sorted(set(batch.pose_guesses_wc) & set(self.backend.frame_ids()))
+        for f, T in self.backend.poses_wc(frames).items():
+            if not np.isfinite(T).all():
+                where = "the end" if self.current_frame is None else f"frame {self.current_frame}"
+                raise EstimateError(f"{where}: the backend's pose of keyframe {f} is not finite")
+
+    def _follow_reinitialisation(self) -> None:
+        """After the frontend re-initialised (tracking lost), the new map shares no observation with the
+        old one: it gets a backend of its own (own gauge and scale priors, at the frontend's continued
+        poses), and the finished segment's estimate is kept for the outputs."""
+        count = int(self.frontend.stats().get("reinitialisations", 0))
+        if count == self._reinitialisations:
+            return
+        self._reinitialisations = count
+        if self.backend is None:
+            return
+        self.backend.flush()
+        est = self.backend.estimate()
+        self._segment_poses.update(est.poses_wc)
+        self._segment_maps.append(est)
+        log.info("tracking lost: map segment %d closed (%d keyframes, %d points); new backend",
+                 len(self._segment_maps), len(est.poses_wc), est.points_w.shape[0])
+        self.backend.close()
+        self.backend = self._build_backend()
+
+    @staticmethod
+    def _tracking_lost(fstats: dict[str, Any]) -> dict[str, Any]:
+        frames = list(fstats.get("lost_frame_ids", []))
+        return {"count": int(fstats.get("lost_frames", len(frames))), "frames": frames,
+                "reinitialisations": int(fstats.get("reinitialisations", 0))}
 
     def _close(self) -> None:
+        self.viewer.close()
         if self.backend is not None:
             try:
                 self.backend.close()

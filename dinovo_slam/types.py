@@ -5,6 +5,7 @@ Nothing here imports torch or gtsam: every module may depend on this one.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -103,3 +104,16 @@ class LoopConstraint:
     scale: float
     inliers: int
     source: str  # "proximity" | "classical"
+
+
+class FlowEstimator(Protocol):
+    """A frontend's measurement of where points of one image are in another (for proximity loop edges).
+
+    `src`, `dst`: images (uint8, HxWx3 or HxW) as the frames carried them; `pts` (M, 2) pixels in `src`;
+    `guess` (M, 2) predicted pixels in `dst`. Returns (xy (M, 2) in `dst`, weight (M, 2) in [0, 1]; 0 where
+    the point was not found).
+    """
+
+    def __call__(self, src: np.ndarray, dst: np.ndarray, pts: np.ndarray,
+                 guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ...

@@ -4,9 +4,13 @@ Importing this package touches neither CUDA nor any weights; frontends are built
 """
 from __future__ import annotations
 
+import logging
+
 from dinovo_slam.config import FrontendConfig
 from dinovo_slam.errors import WeightsError
 from dinovo_slam.types import Intrinsics
+
+log = logging.getLogger("dinovo_slam.frontend")
 
 
 def build_frontend(cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "cpu", seed: int = 0):
@@ -20,6 +24,30 @@ def build_frontend(cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "c
             f"frontend.kind={cfg.kind} needs trained weights, and none were given. Options: "
             "--weights FILE (or --set frontend.weights=FILE) with a dinovo-slam checkpoint, "
             "depth_anything_v2_vits.pth plus training (dinovo train), DPVO's dpvo.pth for frontend.kind=dpvo; "
+            "--set frontend.weights=random for an untrained network (tests and benchmarks only); "
             "or --set frontend.kind=classical, the weight-free frontend")
-    raise WeightsError(f"frontend.kind={cfg.kind}: the learned frontend is not part of this version yet "
-                       "(use frontend.kind=classical)")
+    from .learned import LearnedFrontend
+
+    return LearnedFrontend(cfg, intrinsics, device=device, seed=seed, net=_learned_net(cfg, device, seed))
+
+
+RANDOM_WEIGHTS = "random"
+
+
+def _learned_net(cfg: FrontendConfig, device: str, seed: int):
+    """The network of a learned frontend: loaded from `cfg.weights`, or untrained for `random` (loudly)."""
+    if cfg.weights != RANDOM_WEIGHTS:
+        from .weights import load_net
+
+        return load_net(cfg.weights, cfg.kind, device)
+    import torch
+
+    from .nets.model import NetConfig
+    from .weights import build_net
+
+    net_config = NetConfig.preset(cfg.kind, cfg.net if cfg.kind == "dinovo" else None)
+    log.warning("frontend.weights=random: an untrained %s network (%s): tracking will be poor; for tests and "
+                "benchmarks", cfg.kind, net_config.backbone)
+    with torch.random.fork_rng(devices=[]):  # the seed fixes the net without touching the caller's RNG
+        torch.manual_seed(seed)
+        return build_net(cfg.kind, net_config)

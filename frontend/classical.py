@@ -37,7 +37,9 @@ BACKWARD_KEYFRAMES = 0  # new patches get edges to this many previous keyframes 
 RETRY_BELOW = 0.8  # when fewer than this fraction of tracks succeed, the failures are retried
 MAX_GAP_RATIO = 4.0  # the motion model extrapolates at most this many inter-keyframe intervals
 MIN_TRACKED = 8  # fewer tracked patches than this and a frame is not used as a keyframe
-MAX_SKIPPED_LOST = 2  # after this many such frames in a row, tracking restarts from the current frame
+MAX_SKIPPED_LOST = 2  # after this many such frames in a row, the frontend re-initialises at the current frame
+STATIC_REINIT_BASELINE = 0.05  # re-initialising after a loss while the camera stood still: the new map's two-view
+#                                baseline is this fraction of the lost map's median depth (no motion to take it from)
 # After window BA an observation farther from its reprojection than OUTLIER_SCALE x the median residual
 # (at least OUTLIER_MIN_PX) is dropped and its track ends: this removes tracks that slide along occlusion
 # boundaries, which stay forward-backward consistent but bias rotation (measured on the synthetic loop).
@@ -65,7 +67,12 @@ class ClassicalFrontend:
         self.timings: dict[str, float] = {"lk": 0.0, "select": 0.0, "ba": 0.0, "total": 0.0}
         self.lost_frames = 0
         self.consecutive_lost = 0
-        self.restarts = 0
+        self.restarts = 0  # re-initialisations after a tracking loss
+        self.lost_ids: list[int] = []  # frames with too few tracked patches
+        # after a loss: (last good keyframe T_cw, the one before, their distance in frames), from which the
+        # new segment's poses are extrapolated (constant velocity) and its scale is taken
+        self.reinit_motion: tuple[np.ndarray, np.ndarray, int, int] | None = None
+        self.reinit_depth = 1.0  # median patch depth of the lost map: the scale when there was no motion
         self.refused_steps = 0
         self.last_tracked = 0
 
@@ -101,6 +108,12 @@ class ClassicalFrontend:
 
     def _track_initialising(self, fid: int, rgb: np.ndarray, gray: np.ndarray) -> None:
         prev = self.graph.keyframes[-1]
+        g = self.graph
+        if int((g.p_alive & (g.p_last_frame == prev)).sum()) < MIN_INIT_TRACKS:
+            # nothing left to track from (the initialisation began on a blank or textureless frame, or lost
+            # its tracks): begin it again at this frame
+            self._restart_initialisation(fid, rgb, gray)
+            return
         ids, res = self._track_live(prev, fid, self.graph.pose_cw[prev], use_reprojection=False)
         flow = np.linalg.norm(res.xy[res.ok] - self.graph.p_last_xy[self.graph.rows(ids[res.ok])], axis=1)
         if flow.size == 0 or np.median(flow) < self.cfg.init_min_flow:
@@ -109,9 +122,18 @@ class ClassicalFrontend:
             self.lk.drop(fid)
             return
         self._commit_tracks(ids, res, fid)
-        self._start_keyframe(fid, self.graph.pose_cw[prev], rgb, gray)
+        self._start_keyframe(fid, self._init_pose_guess(fid, prev), rgb, gray)
         if len(self.graph.keyframes) >= self.cfg.init_frames:
             self._try_initialise()
+
+    def _restart_initialisation(self, fid: int, rgb: np.ndarray, gray: np.ndarray) -> None:
+        g = self.graph
+        pose = self._init_pose_guess(fid, g.keyframes[-1])
+        for f in list(g.keyframes):  # they become frames posed relative to the new first keyframe
+            self.nonkey[f] = (fid, g.pose_cw[f] @ inv_pose(pose))
+            g.remove_keyframe(f)
+            self.lk.drop(f)
+        self._start_keyframe(fid, pose, rgb, gray)
 
     def _try_initialise(self) -> None:
         g = self.graph
@@ -142,10 +164,17 @@ class ClassicalFrontend:
     def _initialise_two_view(self, f0: int, fl: int, ids: np.ndarray, pts0: np.ndarray, ptsl: np.ndarray) -> bool:
         g = self.graph
         Kmat = np.array([[self.K[0], 0, self.K[2]], [0, self.K[1], self.K[3]], [0, 0, 1]])
-        E, mask = cv2.findEssentialMat(pts0, ptsl, Kmat, method=cv2.RANSAC, prob=0.999, threshold=ESSENTIAL_PX)
-        if E is None or E.shape != (3, 3):
+        try:
+            E, mask = cv2.findEssentialMat(pts0, ptsl, Kmat, method=cv2.RANSAC, prob=0.999,
+                                           threshold=ESSENTIAL_PX)
+            if E is None or E.shape != (3, 3):
+                return False
+            n_in, R, t, mask2 = cv2.recoverPose(E, pts0, ptsl, Kmat, mask=mask.copy())
+        except cv2.error as exc:  # degenerate tracks (e.g. a solver without real roots): try again later
+            log.debug("two-view %d-%d failed: %s", f0, fl, exc)
             return False
-        n_in, R, t, mask2 = cv2.recoverPose(E, pts0, ptsl, Kmat, mask=mask.copy())
+        anchor = g.pose_cw[f0]  # identity for the first map; the extrapolated pose after a re-initialisation
+        t = t * self._segment_scale(f0, fl)
         log.debug("two-view %d-%d: %d tracks, %d essential inliers, %d in front", f0, fl, len(ids),
                   int(mask.sum()), n_in)
         if n_in < MIN_INIT_TRACKS:
@@ -166,7 +195,7 @@ class ClassicalFrontend:
         g.p_invd[rows] = 1.0 / X[good, 2]
         # intermediate keyframes by PnP on the triangulated patches
         obj = X[good]
-        g.pose_cw[fl] = T_l
+        g.pose_cw[fl] = T_l @ anchor
         for f in g.keyframes[1:-1]:
             esel = (g.e_frame == f) & np.isin(g.e_patch, ids[good])
             pose = None
@@ -177,7 +206,7 @@ class ClassicalFrontend:
                 if okp:
                     pose = np.eye(4)
                     pose[:3, :3], pose[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
-            g.pose_cw[f] = pose if pose is not None else T_l  # BA below refines a fallback
+            g.pose_cw[f] = (pose if pose is not None else T_l) @ anchor  # BA below refines a fallback
         # other patches: median inverse depth of the triangulated ones
         med = float(np.median(g.p_invd[rows]))
         others = ~np.isin(g.p_id, ids[good]) & (g.p_host != f0)
@@ -207,6 +236,7 @@ class ClassicalFrontend:
         if self.last_tracked < MIN_TRACKED:
             self.lost_frames += 1
             self.consecutive_lost += 1
+            self.lost_ids.append(fid)
             if self.consecutive_lost <= MAX_SKIPPED_LOST:
                 # a blank, blurred or corrupt frame: it gets the motion-model pose, and the next frame is
                 # tracked from the last good keyframe again
@@ -215,11 +245,11 @@ class ClassicalFrontend:
                 self.nonkey[fid] = (prev, guess @ inv_pose(g.pose_cw[prev]))
                 self.lk.drop(fid)
                 return FactorBatch.empty()
-            # the last good keyframe is too far behind to track from: restart the tracks here, with the
-            # motion-model pose (what is still tracked keeps the new segment tied to the map)
-            log.warning("frame %d: tracking lost for %d frames; restarting tracks from this frame", fid,
+            # the last good keyframe is too far behind to track from: hand the whole map to the backend and
+            # initialise a new one here (a new two-view geometry), continuing the old one's motion and scale
+            log.warning("frame %d: tracking lost for %d frames; re-initialising from this frame", fid,
                         self.consecutive_lost)
-            self.restarts += 1
+            return self._reinitialise(fid, rgb, gray)
         self.consecutive_lost = 0
         self._end_lost_tracks(ids, res)
         self._commit_tracks(ids, res, fid)
@@ -231,6 +261,54 @@ class ClassicalFrontend:
         self._reject_outliers()
         self._keyframe_removal()
         return self._freeze_old()
+
+    # --- re-initialisation after a tracking loss ----------------------------------------------------------
+    def _reinitialise(self, fid: int, rgb: np.ndarray, gray: np.ndarray) -> FactorBatch:
+        """Freeze the whole map (it goes to the backend), then start a new one at `fid`, whose poses continue
+        the last good motion (constant velocity) and whose two-view baseline takes that motion's length."""
+        g = self.graph
+        kf = g.keyframes
+        pos = self.position
+        if len(kf) >= 2:
+            self.reinit_motion = (g.pose_cw[kf[-1]].copy(), g.pose_cw[kf[-2]].copy(),
+                                  pos[kf[-1]], max(1, pos[kf[-1]] - pos[kf[-2]]))
+        else:
+            self.reinit_motion = (g.pose_cw[kf[-1]].copy(), g.pose_cw[kf[-1]].copy(), pos[kf[-1]], 1)
+        invd = self._median_inverse_depth(kf[-3:])
+        self.reinit_depth = 1.0 / invd if invd > 0 else 1.0
+        hosts = sorted(set(int(h) for h in g.p_host))
+        batch = g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
+        for f in list(g.keyframes):  # every keyframe leaves the graph with its last estimate
+            g.keyframes.remove(f)
+            g.retired_cw[f] = g.pose_cw.pop(f)
+        self.lk.keep_only({fid})
+        self.initialized = False
+        self.consecutive_lost = 0
+        self.restarts += 1
+        self._start_keyframe(fid, self._extrapolated_pose(fid), rgb, gray)
+        return batch
+
+    def _extrapolated_pose(self, fid: int) -> np.ndarray:
+        """T_cw of frame `fid` by the last good motion before the loss, at constant velocity."""
+        assert self.reinit_motion is not None
+        last_cw, prev_cw, last_pos, gap = self.reinit_motion
+        return damped_linear_motion(last_cw, prev_cw, (self.position[fid] - last_pos) / gap)
+
+    def _init_pose_guess(self, fid: int, prev: int) -> np.ndarray:
+        """Pose of a keyframe added while initialising: the previous keyframe's (the first map, where
+        the two-view geometry sets them all), or the extrapolated one after a loss."""
+        if self.reinit_motion is None:
+            return self.graph.pose_cw[prev]
+        return self._extrapolated_pose(fid)
+
+    def _segment_scale(self, f0: int, fl: int) -> float:
+        """Length of the two-view baseline: 1 for the first map (it sets the scale); after a re-
+        initialisation the distance the last good motion predicts, else the lost map's median depth."""
+        if self.reinit_motion is None:
+            return 1.0
+        baseline = float(np.linalg.norm(inv_pose(self._extrapolated_pose(fl))[:3, 3]
+                                        - inv_pose(self._extrapolated_pose(f0))[:3, 3]))
+        return baseline if baseline > 1e-9 else self.reinit_depth * STATIC_REINIT_BASELINE
 
     def _median_inverse_depth(self, frames: list[int]) -> float:
         g = self.graph
@@ -514,6 +592,23 @@ class ClassicalFrontend:
             resolve(f)
         return {f: out[f] for f in self.order}
 
+    def flow_estimator(self):
+        """The frontend's flow/weight measurement between two arbitrary images (proximity loop edges):
+        the same pyramidal LK, forward-backward and photometric weights as tracking."""
+        params = self.lk.params
+
+        def measure(src: np.ndarray, dst: np.ndarray, pts: np.ndarray, guess: np.ndarray):
+            cache = PyramidCache(params)
+            a = cv2.cvtColor(src, cv2.COLOR_RGB2GRAY) if src.ndim == 3 else src
+            b = cv2.cvtColor(dst, cv2.COLOR_RGB2GRAY) if dst.ndim == 3 else dst
+            cache.add(0, a)
+            cache.add(1, b)
+            res = track_points(cache, 0, 1, np.asarray(pts, float), np.asarray(guess, float),
+                               (b.shape[1], b.shape[0]))
+            return res.xy, np.repeat(res.weight[:, None], 2, axis=1)
+
+        return measure
+
     def apply_correction(self, poses_wc: dict[int, np.ndarray]) -> None:
         """Set live keyframes known to `poses_wc`; move the others rigidly with the newest corrected one."""
         g = self.graph
@@ -531,4 +626,5 @@ class ClassicalFrontend:
     def stats(self) -> dict[str, float]:
         return {**{f"{k}_s": v for k, v in self.timings.items()}, "keyframes_live": len(self.graph.keyframes),
                 "patches_live": int(self.graph.p_id.size), "edges_live": int(self.graph.e_patch.size),
-                "lost_frames": self.lost_frames, "restarts": self.restarts, "refused_ba_steps": self.refused_steps, "initialized": self.initialized}
+                "lost_frames": self.lost_frames, "lost_frame_ids": list(self.lost_ids),
+                "restarts": self.restarts, "reinitialisations": self.restarts, "refused_ba_steps": self.refused_steps, "initialized": self.initialized}

@@ -22,7 +22,7 @@ from torch import Tensor
 
 RADIUS = 3
 LEVELS = (1, 4)
-CHUNK_BYTES = 64 * 2**20  # gathered target features per chunk of edges
+CHUNK_BYTES = 8 * 2**20  # gathered target features per chunk of edges (small: stays in cache)
 REGION_MARGIN = 2  # pixels a patch pixel's window may shift against the centre's within the shared region
 OFF_MAP = 1e4  # where non-finite coordinates are sent (far outside any map)
 
@@ -127,7 +127,7 @@ def correlation(gmap: Tensor, maps: list[Tensor], coords: Tensor, jj: Tensor, ra
         jj: (E,) index of each edge's target map in `maps`.
     """
     E, C, P = gmap.shape[0], gmap.shape[1], gmap.shape[2]
-    per_edge = P * P * (2 * radius + 2) ** 2 * C * gmap.element_size()
+    per_edge = (2 * radius + 2 + 2 * REGION_MARGIN) ** 2 * C * gmap.element_size()  # its gathered region
     step = max(1, chunk_bytes // max(per_edge, 1))
     if channels_last:
         tables = [(m.reshape(-1, C).to(gmap.dtype), m.shape[1], m.shape[2]) for m in maps]

@@ -41,7 +41,7 @@ def select_patches(
     """Pick up to `num` patch centres (num, 2) as (x, y) full-resolution pixels, best first.
 
     adaptive (inference): W' = prior * [valid]; cell maxima; sorted; top `num` with a positive score.
-    grid (training): one uniformly random pixel in each cell of the valid map, `num` cells drawn at random.
+    grid (training): one uniformly random valid pixel in each cell, `num` of those cells drawn at random.
     random (DPVO): uniformly random valid pixels.
     """
     h, w = prior.shape
@@ -58,14 +58,11 @@ def select_patches(
         perm = torch.randperm(candidates.numel(), generator=generator)[:num]
         flat = candidates[perm]
     elif mode == "grid":
-        rows = torch.arange(0, h, cell)
-        cols = torch.arange(0, w, cell)
-        r0, c0 = torch.meshgrid(rows, cols, indexing="ij")
-        r0, c0 = r0.flatten(), c0.flatten()
-        dr = (torch.rand(r0.shape, generator=generator) * torch.clamp(h - r0, max=cell)).long()
-        dc = (torch.rand(c0.shape, generator=generator) * torch.clamp(w - c0, max=cell)).long()
-        flat = (r0 + dr) * w + (c0 + dc)
-        flat = flat[mask.flatten()[flat]]
+        # i.i.d. uniform scores on the valid pixels: each cell's maximum is a uniformly random valid pixel
+        # of that cell (cells without one offer nothing)
+        noise = torch.rand(prior.shape, generator=generator, dtype=torch.float32) + 1.0
+        scores, flat = cell_maxima(torch.where(mask, noise, torch.zeros_like(noise)), cell)
+        flat = flat[scores > 0]
         perm = torch.randperm(flat.numel(), generator=generator)[:num]
         flat = flat[perm]
     else:

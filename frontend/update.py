@@ -97,6 +97,14 @@ class SoftAgg(nn.Module):
         return self.h(y)[group]
 
 
+def pair_key(ii: Tensor, jj: Tensor) -> Tensor:
+    """One integer per (host, target) frame pair (DPVO's ii * 12345 + jj, without its range limit)."""
+    if jj.numel() == 0:
+        return ii
+    j0 = jj.min()
+    return ii * (int(jj.max() - j0) + 1) + (jj - j0)
+
+
 def track_neighbours(kk: Tensor, jj: Tensor) -> tuple[Tensor, Tensor]:
     """For each edge, the edge of the same patch with the next-lower / next-higher target frame (-1: none).
 
@@ -117,14 +125,6 @@ def track_neighbours(kk: Tensor, jj: Tensor) -> tuple[Tensor, Tensor]:
     ix = torch.empty_like(order).scatter_(0, order, prev_sorted)
     jx = torch.empty_like(order).scatter_(0, order, next_sorted)
     return ix, jx
-
-
-def pair_key(ii: Tensor, jj: Tensor) -> Tensor:
-    """One integer per (host, target) frame pair (DPVO's ii * 12345 + jj, without its range limit)."""
-    if jj.numel() == 0:
-        return ii
-    j0 = jj.min()
-    return ii * (int(jj.max() - j0) + 1) + (jj - j0)
 
 
 class UpdateOperator(nn.Module):

@@ -1,0 +1,32 @@
+"""Loop closure: proximity edges and classical ORB-retrieval loops with a Sim(3) pose-graph correction."""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+from dinovo_slam.config import LoopConfig
+from dinovo_slam.types import FlowEstimator, Intrinsics
+
+
+def build_loop_closer(cfg: LoopConfig, intrinsics: Intrinsics, seed: int = 0,
+                      solve_pose_graph: Callable | None = None, flow: FlowEstimator | None = None):
+    """The pipeline's loop module: a LoopCloser (a do-nothing one when both detectors are off).
+
+    `solve_pose_graph` (poses_wc, loop constraints) -> result with `poses_wc`, `scales`: the backend's Sim(3)
+    pose graph (`dinovo_slam.backend.pose_graph.optimize_pose_graph`), handed in by the pipeline because
+    loop/ never imports the backend. `flow`: the frontend's flow estimator for proximity edges (without one,
+    proximity loop closure is off, with a warning).
+    """
+    from .closer import LoopCloser
+
+    if cfg.classical and solve_pose_graph is None:
+        raise ValueError("classical loop closure needs a pose-graph solver")
+    proximity = None
+    if cfg.proximity and flow is None:
+        logging.getLogger("dinovo_slam.loop").warning("the frontend offers no flow estimator: proximity loop "
+                                                      "closure is off")
+    elif cfg.proximity:
+        from .proximity import ProximityDetector
+
+        proximity = ProximityDetector(cfg, intrinsics, flow)
+    return LoopCloser(cfg, intrinsics, solve_pose_graph, seed, proximity)

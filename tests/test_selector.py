@@ -51,3 +51,50 @@ def test_grid_and_random_modes_stay_inside_valid_region_and_are_seeded():
         b = select_patches(prior, 6, 4, mode=mode, stride=1, valid=valid, generator=torch.Generator().manual_seed(1))
         assert torch.equal(a, b)
         assert len(a) > 0 and (a[:, 0] >= 8).all()
+
+
+def test_adaptive_masks_non_positive_depth_before_taking_cell_maxima():
+    """W' = W * [D > 0]: a cell whose best prior lies where D <= 0 gives its best remaining pixel."""
+    prior = torch.zeros(4, 8)
+    prior[1, 1], prior[2, 2] = 0.9, 0.4  # left cell: best at (1, 1), runner-up at (2, 2)
+    prior[0, 5] = 0.7  # right cell
+    depth = torch.ones(4, 8)
+    depth[1, 1] = 0.0  # no depth at the left cell's best pixel
+    depth[0, 5] = -1.0  # negative: masked too -> the right cell is empty (everything else is zero)
+    xy = select_patches(prior, num=5, cell=4, mode="adaptive", stride=1, valid=depth > 0)
+    assert xy.tolist() == [[2.0, 2.0]]
+
+
+def test_adaptive_keeps_exactly_top_n_of_the_cell_maxima():
+    g = torch.Generator().manual_seed(0)
+    prior = torch.rand(32, 48, generator=g)
+    scores, flat = cell_maxima(prior, 8)
+    best = flat[torch.argsort(scores, descending=True)[:10]]
+    xy = select_patches(prior, num=10, cell=8, mode="adaptive", stride=1)
+    assert (xy[:, 1] * 48 + xy[:, 0]).long().tolist() == best.tolist()
+    assert len(xy) == 10
+
+
+def test_grid_gives_one_valid_pixel_per_cell():
+    valid = torch.zeros(16, 16, dtype=torch.bool)
+    valid[3, 2] = True  # cell (0, 0): a single valid pixel, which must be the one chosen
+    valid[8:, 8:] = True  # cell (1, 1) fully valid; cells (0, 1), (1, 0) empty
+    for seed in range(5):
+        xy = select_patches(torch.zeros(16, 16), num=10, cell=8, mode="grid", stride=1, valid=valid,
+                            generator=torch.Generator().manual_seed(seed))
+        cells = sorted((int(y) // 8, int(x) // 8) for x, y in xy.tolist())
+        assert cells == [(0, 0), (1, 1)]
+        assert [2.0, 3.0] in xy.tolist()
+    # different seeds pick different pixels of the full cell
+    picks = {tuple(select_patches(torch.zeros(16, 16), 10, 8, mode="grid", stride=1, valid=valid,
+                                  generator=torch.Generator().manual_seed(s)).tolist()[0]) for s in range(8)}
+    assert len(picks) > 2
+
+
+def test_random_mode_gives_distinct_valid_pixels():
+    valid = torch.rand(12, 12, generator=torch.Generator().manual_seed(3)) > 0.5
+    xy = select_patches(torch.zeros(12, 12), num=20, cell=4, mode="random", stride=1, valid=valid,
+                        generator=torch.Generator().manual_seed(4))
+    flat = (xy[:, 1] * 12 + xy[:, 0]).long()
+    assert len(xy) == 20 and flat.unique().numel() == 20
+    assert valid.flatten()[flat].all()

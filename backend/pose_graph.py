@@ -1,0 +1,137 @@
+"""A Sim(3) pose graph over keyframes (GTSAM `Similarity3`, Levenberg-Marquardt): the loop correction.
+
+Nodes: S_wc per keyframe (camera -> world, with a scale). Edges: odometry between consecutive keyframes
+(the relative pose of the current estimate, scale 1) and loop edges (relative Sim(3) from a loop detector,
+wrapped in a robust kernel so one wrong loop cannot drag the graph). The first keyframe is held by a tight
+prior (gauge). The solution gives corrected T_wc and, per frame, the factor by which the structure that frame
+hosts is scaled (`IsamBackend.reseed(poses, scales)` applies both).
+
+Sim(3) as 4x4 matrices here: [[s R, t], [0, 1]], mapping p -> s R p + t (GTSAM's Similarity3(R, t', s) maps
+p -> s (R p + t'), so t' = t / s).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import S as SYM
+
+from dinovo_slam.types import LoopConstraint
+
+GAUGE_SIGMA = 1e-6
+MAX_ITERATIONS = 100
+
+
+@dataclass
+class PoseGraphSigmas:
+    """Per-edge standard deviations: rotation (rad), translation (map units), log-scale."""
+
+    odom_rot: float = 0.01
+    odom_trans: float = 0.05
+    odom_scale: float = 0.01
+    loop_rot: float = 0.01
+    loop_trans: float = 0.05
+    loop_scale: float = 0.01
+    loop_huber_k: float = 3.0  # in sigmas
+
+    def odom(self) -> np.ndarray:
+        return np.array([self.odom_rot] * 3 + [self.odom_trans] * 3 + [self.odom_scale])
+
+    def loop(self) -> np.ndarray:
+        return np.array([self.loop_rot] * 3 + [self.loop_trans] * 3 + [self.loop_scale])
+
+
+@dataclass
+class PoseGraphResult:
+    poses_wc: dict[int, np.ndarray]  # corrected T_wc (rigid, 4x4)
+    scales: dict[int, float]  # per frame: factor for the structure it hosts
+    error_before: float
+    error_after: float
+    iterations: int
+    loop_residuals: list[float] = field(default_factory=list)  # whitened norm of each loop edge after solving
+
+
+def to_similarity3(M: np.ndarray) -> gtsam.Similarity3:
+    M = np.asarray(M, float)
+    s = float(np.cbrt(np.linalg.det(M[:3, :3])))
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"not a Sim(3) matrix (det {np.linalg.det(M[:3, :3])})")
+    R = M[:3, :3] / s
+    U, _, Vt = np.linalg.svd(R)  # re-orthonormalise
+    return gtsam.Similarity3(gtsam.Rot3(U @ Vt), M[:3, 3] / s, s)
+
+
+def from_similarity3(S: gtsam.Similarity3) -> np.ndarray:
+    s = float(S.scale())
+    M = np.eye(4)
+    M[:3, :3] = s * S.rotation().matrix()
+    M[:3, 3] = s * np.asarray(S.translation())
+    return M
+
+
+def constraint_matrix(c: LoopConstraint) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, :3] = c.scale * np.asarray(c.rotation)
+    M[:3, 3] = np.asarray(c.translation)
+    return M
+
+
+def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[LoopConstraint],
+                        sigmas: PoseGraphSigmas | None = None,
+                        extra_edges: Sequence[tuple[int, int, np.ndarray]] = ()) -> PoseGraphResult:
+    """Solve the Sim(3) pose graph: odometry edges from `poses_wc` (consecutive frame ids), loop edges.
+
+    `extra_edges`: more odometry-like edges (i, j, 4x4 relative Sim(3)) with odometry sigmas.
+    ValueError if a loop names a frame not in `poses_wc`.
+    """
+    sig = sigmas or PoseGraphSigmas()
+    frames = sorted(int(f) for f in poses_wc)
+    if len(frames) < 2:
+        raise ValueError("pose graph needs at least two frames")
+    known = set(frames)
+    for c in loops:
+        if c.frame_i not in known or c.frame_j not in known:
+            raise ValueError(f"loop {c.frame_i}-{c.frame_j}: frame not in the pose graph")
+    T = {f: np.asarray(poses_wc[f], float) for f in frames}
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for f in frames:
+        values.insert(SYM(f), to_similarity3(T[f]))
+    graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), to_similarity3(T[frames[0]]),
+                                           gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
+    odom_noise = gtsam.noiseModel.Diagonal.Sigmas(sig.odom())
+    for a, b in zip(frames[:-1], frames[1:]):
+        rel = np.linalg.inv(T[a]) @ T[b]
+        graph.add(gtsam.BetweenFactorSimilarity3(SYM(a), SYM(b), to_similarity3(rel), odom_noise))
+    for a, b, rel in extra_edges:
+        graph.add(gtsam.BetweenFactorSimilarity3(SYM(int(a)), SYM(int(b)), to_similarity3(rel), odom_noise))
+    loop_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(sig.loop_huber_k),
+                                                gtsam.noiseModel.Diagonal.Sigmas(sig.loop()))
+    loop_factors = []
+    for c in loops:
+        fac = gtsam.BetweenFactorSimilarity3(SYM(c.frame_i), SYM(c.frame_j),
+                                             to_similarity3(constraint_matrix(c)), loop_noise)
+        graph.add(fac)
+        loop_factors.append(fac)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(MAX_ITERATIONS)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    before = graph.error(values)
+    result = opt.optimize()
+    poses, scales = {}, {}
+    for f in frames:
+        M = from_similarity3(result.atSimilarity3(SYM(f)))
+        s = float(np.cbrt(np.linalg.det(M[:3, :3])))
+        P = np.eye(4)
+        P[:3, :3], P[:3, 3] = M[:3, :3] / s, M[:3, 3]
+        poses[f], scales[f] = P, s
+    white = gtsam.noiseModel.Diagonal.Sigmas(sig.loop())
+    residuals = []
+    for fac in loop_factors:
+        Si, Sj = result.atSimilarity3(fac.keys()[0]), result.atSimilarity3(fac.keys()[1])
+        err = fac.measured().localCoordinates(Si.between(Sj))
+        residuals.append(float(np.linalg.norm(white.whiten(err))))
+    return PoseGraphResult(poses, scales, float(before), float(graph.error(result)), int(opt.iterations()),
+                           residuals)

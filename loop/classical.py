@@ -1,0 +1,188 @@
+"""Classical loop detection: ORB bag-of-words retrieval, temporal consistency, geometric verification and a
+relative Sim(3) from 3-D-3-D matches (depths from the map).
+
+The detector keeps, per keyframe, its ORB features and TF-IDF vector. `query` retrieves the best earlier
+keyframe (>= `retrieval_separation` frames back, score >= `retrieval_score`) and reports a candidate only
+after `temporal_consistency` consecutive queries retrieved neighbouring keyframes. `verify` matches ORB
+descriptors, keeps the fundamental-matrix RANSAC inliers, lifts both sides to 3-D with map depths and fits
+a Sim(3) with RANSAC + Umeyama.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from dinovo_slam.config import LoopConfig
+from dinovo_slam.types import Intrinsics, LoopConstraint
+
+from .sim3 import ransac_umeyama
+from .vocabulary import OrbFeatures, Vocabulary, orb_features
+
+log = logging.getLogger("dinovo_slam.loop")
+
+RATIO_TEST = 0.8  # Lowe's ratio for ORB matches
+FUNDAMENTAL_PX = 1.5  # epipolar RANSAC threshold
+DEPTH_RADIUS_PX = 4.0  # a keypoint takes the depth of the nearest map observation within this radius
+CONSISTENCY_FRAMES = 30  # consecutive retrievals agree when their candidates are this close (frame ids)
+TOP_K = 4  # candidates kept per query (distinct places)
+
+# (xy (M, 2), depth (M,)) of map points observed in a frame; empty arrays if none
+DepthSamples = Callable[[int], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class Candidate:
+    query: int
+    match: int
+    score: float
+
+
+@dataclass
+class Verification:
+    constraint: LoopConstraint | None
+    matches: int = 0
+    epipolar_inliers: int = 0
+    with_depth: int = 0
+    reason: str = ""
+
+
+class ClassicalDetector:
+    def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, vocab: Vocabulary, seed: int = 0) -> None:
+        self.cfg = cfg
+        self.K = intrinsics.matrix()
+        self.Kinv = np.linalg.inv(self.K)
+        self.vocab = vocab
+        self.features: dict[int, OrbFeatures] = {}
+        self.bows: dict[int, np.ndarray] = {}
+        self._db_ids: list[int] = []
+        self._db: np.ndarray = np.zeros((0, vocab.size))
+        self._streak: list[list[Candidate]] = []  # the candidates of the last queries
+        self.rng = np.random.default_rng(seed)
+
+    # --- per frame ----------------------------------------------------------------------------------
+    def observe(self, fid: int, gray: np.ndarray) -> None:
+        f = orb_features(gray)
+        self.features[fid] = f
+        self.bows[fid] = self.vocab.bow(f.desc)
+
+    def observed(self) -> list[int]:
+        return list(self.features)
+
+    def forget(self, fid: int) -> None:
+        self.features.pop(fid, None)
+        self.bows.pop(fid, None)
+
+    def _append(self, fid: int, bow: np.ndarray) -> None:
+        n = len(self._db_ids)
+        if n == self._db.shape[0]:  # grow by doubling: appending stays O(1) amortised over long sequences
+            grown = np.zeros((max(64, 2 * n), self.vocab.size))
+            grown[:n] = self._db[:n]
+            self._db = grown
+        self._db[n] = bow
+        self._db_ids.append(fid)
+
+    def scores(self, bow: np.ndarray) -> np.ndarray:
+        n = len(self._db_ids)
+        if not n:
+            return np.zeros((0,))
+        return 1.0 - 0.5 * np.abs(self._db[:n] - bow[None, :]).sum(axis=1)
+
+    def retrieve(self, fid: int) -> list[Candidate]:
+        """Up to TOP_K database keyframes scoring >= retrieval_score, far enough back, best first, each
+        from a different place (candidates closer than CONSISTENCY_FRAMES to a better one are dropped)."""
+        n = len(self._db_ids)
+        if not n:
+            return []
+        ids = np.asarray(self._db_ids)
+        s = np.where(ids <= fid - self.cfg.retrieval_separation, self.scores(self.bows[fid]), -1.0)
+        out: list[Candidate] = []
+        for k in np.argsort(-s):
+            if s[k] < self.cfg.retrieval_score or len(out) >= TOP_K:
+                break
+            if all(abs(int(ids[k]) - c.match) > CONSISTENCY_FRAMES for c in out):
+                out.append(Candidate(fid, int(ids[k]), float(s[k])))
+        return out
+
+    def query(self, fid: int) -> list[Candidate]:
+        """Retrieve for keyframe `fid`, then add it to the database.
+
+        Returns the candidates that are temporally consistent: each of the previous
+        `temporal_consistency - 1` queries retrieved a keyframe within CONSISTENCY_FRAMES of it. Keeping the
+        top few (not only the best) lets a true revisit through where repeated places outscore it.
+        """
+        found = self.retrieve(fid)
+        self._append(fid, self.bows[fid])
+        self._streak.append(found)
+        need = self.cfg.temporal_consistency
+        self._streak = self._streak[-need:]
+        if len(self._streak) < need:
+            return []
+        return [c for c in found
+                if all(any(abs(c.match - p.match) <= CONSISTENCY_FRAMES for p in prev) for prev in self._streak[:-1])]
+
+    def clear_database(self) -> None:
+        self._db_ids, self._db, self._streak = [], np.zeros((0, self.vocab.size)), []
+
+    def reset_streak(self) -> None:
+        self._streak = []
+
+    # --- verification ---------------------------------------------------------------------------------
+    def verify(self, old: int, new: int, depths: DepthSamples) -> Verification:
+        fa, fb = self.features.get(old), self.features.get(new)
+        if fa is None or fb is None or len(fa.desc) < 2 or len(fb.desc) < 2:
+            return Verification(None, reason="no features")
+        matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        pairs = matcher.knnMatch(fb.desc, fa.desc, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < RATIO_TEST * p[1].distance]
+        v = Verification(None, matches=len(good))
+        if len(good) < self.cfg.min_inliers:
+            v.reason = "too few ORB matches"
+            return v
+        xb = fb.xy[[m.queryIdx for m in good]]
+        xa = fa.xy[[m.trainIdx for m in good]]
+        F, mask = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, FUNDAMENTAL_PX, 0.999)
+        if F is None or mask is None:
+            v.reason = "no fundamental matrix"
+            return v
+        inl = mask.reshape(-1).astype(bool)
+        v.epipolar_inliers = int(inl.sum())
+        if v.epipolar_inliers < self.cfg.min_inliers:
+            v.reason = "too few epipolar inliers"
+            return v
+        xa, xb = xa[inl], xb[inl]
+        da, db = self._depth_at(old, xa, depths), self._depth_at(new, xb, depths)
+        ok = np.isfinite(da) & np.isfinite(db)
+        v.with_depth = int(ok.sum())
+        if v.with_depth < self.cfg.min_inliers:
+            v.reason = "too few matches with map depth"
+            return v
+        Pa = self._lift(xa[ok], da[ok])
+        Pb = self._lift(xb[ok], db[ok])
+        res = ransac_umeyama(Pb, Pa, self.cfg.ransac_iters, self.cfg.ransac_thresh, self.rng)
+        n_in = int(res.inliers.sum()) if res is not None else 0
+        if res is None or n_in < self.cfg.min_inliers:
+            v.reason = f"Sim(3) RANSAC: {n_in} inliers"
+            return v
+        S = res.sim3  # maps points in `new`'s camera to `old`'s: T_old^-1 T_new
+        v.constraint = LoopConstraint(old, new, S.rotation, S.translation, S.scale, n_in, "classical")
+        return v
+
+    def _lift(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        rays = np.c_[xy, np.ones(len(xy))] @ self.Kinv.T
+        return rays * depth[:, None]
+
+    @staticmethod
+    def _depth_at(fid: int, xy: np.ndarray, depths: DepthSamples) -> np.ndarray:
+        sxy, sd = depths(fid)
+        out = np.full(len(xy), np.nan)
+        if len(sd) == 0:
+            return out
+        dist, idx = cKDTree(sxy).query(xy, k=1, distance_upper_bound=DEPTH_RADIUS_PX)
+        hit = np.isfinite(dist)
+        out[hit] = sd[idx[hit]]
+        return out

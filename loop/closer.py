@@ -1,0 +1,341 @@
+"""The loop module the pipeline talks to: it sees frames and frozen batches, and after each backend update
+closes loops on the keyframes whose structure has reached the backend.
+
+Flow (all on the caller's thread, bounded per keyframe; see benchmarks/loop_closure.py):
+1. `observe_frame(frame)`: ORB + TF-IDF vector of every tracked frame (keyframe status is only known later)
+   and, for proximity, the grey image.
+2. `observe_batch(batch)`: remembers where each patch was observed (frame, pixel): map depths for ORB
+   keypoints come from these observations and the backend's points.
+3. `after_update(backend, frontend)`: keyframes whose own patches are now in the backend are processed in
+   order: retrieval -> temporal consistency -> verification -> plausibility -> Sim(3) pose graph ->
+   `backend.reseed` + a robust pose constraint in the backend + `frontend.apply_correction`; and every
+   `proximity_every` keyframes, proximity edges (loop/proximity.py) go into the backend as one batch.
+   Loops whose constraint later disagrees with the map are removed from the backend by factor index.
+
+The backend and frontend are used through their public methods only (no import of either); the Sim(3)
+pose-graph solver is handed in by the pipeline.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dinovo_slam.config import LoopConfig
+from dinovo_slam.types import FactorBatch, Frame, Intrinsics, LoopConstraint
+
+from .classical import ClassicalDetector
+from .vocabulary import Vocabulary, to_gray
+
+log = logging.getLogger("dinovo_slam.loop")
+
+LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a correction
+LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
+LOOP_TRANS_SIGMA_MIN = 0.05  # map units
+MIN_DEPTH_WEIGHT = 0.05  # observations weaker than this give no keypoint depth (the backend's min_weight)
+INCONSISTENT_FACTOR = 3.0
+LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree  # a kept loop whose error exceeds this times the plausibility bound is removed
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+@dataclass
+class AcceptedLoop:
+    constraint: LoopConstraint
+    score: float
+    correction_map: float  # how far the pose graph moved the newer frame (map units; monocular scale)
+    correction_deg: float
+    factor_ids: list[int] = field(default_factory=list)
+    removed: bool = False
+
+    def as_dict(self, metres_per_unit: float | None = None) -> dict[str, Any]:
+        c = self.constraint
+        out = dict(frame_i=c.frame_i, frame_j=c.frame_j, inliers=c.inliers, source=c.source,
+                   score=round(self.score, 4), scale=round(float(c.scale), 5),
+                   correction_map_units=round(self.correction_map, 4), correction_deg=round(self.correction_deg, 3),
+                   removed=self.removed)
+        if metres_per_unit is not None:  # known with ground truth (the Sim(3) alignment's scale)
+            out["correction_m"] = round(self.correction_map * metres_per_unit, 4)
+        return out
+
+
+class LoopCloser:
+    def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, solve_pose_graph: Callable, seed: int = 0,
+                 proximity: Any = None) -> None:
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self.solve_pose_graph = solve_pose_graph
+        self.classical = (ClassicalDetector(cfg, intrinsics, Vocabulary.load(cfg.vocabulary), seed)
+                          if cfg.classical else None)
+        self.proximity = proximity  # a ProximityDetector (loop/proximity.py) or None
+        self.obs: dict[int, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)  # frame -> (pids, xy)
+        self.frozen_hosts: set[int] = set()
+        self.hosted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # host frame -> its patches (ids, pixels)
+        self.processed: list[int] = []
+        self._done: set[int] = set()
+        self._backend = None
+        self._archived: list[AcceptedLoop] = []
+        self.loops: list[AcceptedLoop] = []
+        self.rejected: list[dict[str, Any]] = []
+        self.timings: dict[str, list[float]] = defaultdict(list)
+        self._since_loop = 10**9
+        self._since_proximity = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.classical is not None or self.proximity is not None
+
+    # --- inputs ---------------------------------------------------------------------------------------
+    def observe_frame(self, frame: Frame) -> None:
+        if not self.enabled:
+            return
+        t0 = time.perf_counter()
+        gray = to_gray(frame.image)
+        if self.classical is not None:
+            self.classical.observe(frame.index, gray)
+        if self.proximity is not None:
+            self.proximity.observe(frame.index, gray)
+        self.timings["observe"].append(time.perf_counter() - t0)
+
+    def observe_batch(self, batch: FactorBatch) -> None:
+        if not self.enabled or (batch.num_edges == 0 and batch.new_patch_ids.size == 0):
+            return
+        strong = batch.weight.min(axis=1) >= MIN_DEPTH_WEIGHT if batch.num_edges else np.zeros(0, bool)
+        for f in np.unique(batch.target_frame[strong]):
+            m = strong & (batch.target_frame == f)
+            self.obs[int(f)].append((batch.patch_ids[m], batch.target_xy[m]))
+        for h in np.unique(batch.new_patch_host):
+            m = batch.new_patch_host == h
+            self.obs[int(h)].append((batch.new_patch_ids[m], batch.new_patch_xy[m]))
+            self.hosted[int(h)] = (batch.new_patch_ids[m], batch.new_patch_xy[m])
+            self.frozen_hosts.add(int(h))
+
+    # --- map access -------------------------------------------------------------------------------------
+    def depth_samples(self, backend, fid: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels in frame `fid` where map points were observed, and those points' depths in `fid`."""
+        if not self.obs.get(fid) or not backend.has_frame(fid):
+            return np.zeros((0, 2)), np.zeros((0,))
+        T = backend.pose_wc(fid)
+        xy, pts = [], []
+        for pids, uv in self.obs[fid]:
+            for p, q in zip(pids.tolist(), uv):
+                try:
+                    pts.append(backend.point_w(p))
+                except KeyError:  # pending or left out by the backend
+                    continue
+                xy.append(q)
+        if not pts:
+            return np.zeros((0, 2)), np.zeros((0,))
+        P = (np.asarray(pts) - T[:3, 3]) @ T[:3, :3]
+        keep = P[:, 2] > 0
+        return np.asarray(xy)[keep], P[keep, 2]
+
+    # --- after each backend update ------------------------------------------------------------------
+    def after_update(self, backend, frontend) -> None:
+        if not self.enabled or backend is None:
+            return
+        if self._backend is not None and backend is not self._backend:
+            # the pipeline started a new map (tracking was lost): loops never join the two maps
+            log.info("new backend map: loop detection starts afresh")
+            self._done.clear()
+            self.processed.clear()
+            self.frozen_hosts.clear()
+            self._archived += self.loops  # they belong to the finished map
+            self.loops = []
+            if self.classical is not None:
+                self.classical.clear_database()
+            if self.proximity is not None:
+                self.proximity.clear()
+        self._backend = backend
+        ready = sorted(f for f in self.frozen_hosts if f not in self._done and backend.has_frame(f))
+        for fid in ready:
+            t0 = time.perf_counter()
+            self._process_keyframe(backend, frontend, fid)
+            self.timings["keyframe"].append(time.perf_counter() - t0)
+
+    def _process_keyframe(self, backend, frontend, fid: int) -> None:
+        self._done.add(fid)
+        if self.processed:  # frames between the last keyframe and this one were dropped by the frontend
+            last = self.processed[-1]
+            for det in (self.classical, self.proximity):
+                if det is None:
+                    continue
+                for f in [f for f in det.observed() if last < f < fid]:
+                    det.forget(f)
+        self.processed.append(fid)
+        self._since_loop += 1
+        self._since_proximity += 1
+        if self.classical is not None and fid in self.classical.bows:
+            t0 = time.perf_counter()
+            cands = self.classical.query(fid)
+            self.timings["retrieval"].append(time.perf_counter() - t0)
+            if self._since_loop > self.cfg.loop_cooldown:
+                for cand in cands:  # best first; the first verified and plausible one closes the loop
+                    if self._try_classical(backend, frontend, cand.match, fid, cand.score):
+                        break
+        # a proximity round every `proximity_every` keyframes, and at once after a correction (the revisit
+        # now reprojects with small flow)
+        corrected = self._since_loop == 0
+        periodic = self._since_proximity >= self.cfg.proximity_every
+        if periodic:
+            self._since_proximity = 0
+            if not corrected:
+                self._check_loops(backend)  # new data may show an accepted loop to be wrong
+        if self.proximity is not None and (periodic or corrected):
+            t0 = time.perf_counter()
+            self.proximity.run(backend, self.processed, self.hosted)
+            self.timings["proximity"].append(time.perf_counter() - t0)
+
+    def _try_classical(self, backend, frontend, old: int, new: int, score: float) -> bool:
+        t0 = time.perf_counter()
+        v = self.classical.verify(old, new, lambda f: self.depth_samples(backend, f))
+        self.timings["verification"].append(time.perf_counter() - t0)
+        if v.constraint is None:
+            log.debug("loop %d-%d rejected: %s", old, new, v.reason)
+            self.rejected.append(dict(frame_i=old, frame_j=new, reason=v.reason, matches=v.matches,
+                                      epipolar_inliers=v.epipolar_inliers, with_depth=v.with_depth))
+            return False
+        c = v.constraint
+        why = self._implausible(backend, c)
+        if why:
+            log.info("loop %d-%d (%d inliers) rejected: %s", old, new, c.inliers, why)
+            self.rejected.append(dict(frame_i=old, frame_j=new, reason=why, inliers=c.inliers))
+            return False
+        t0 = time.perf_counter()
+        ok = self._correct(backend, frontend, c, score)
+        self.timings["correction"].append(time.perf_counter() - t0)
+        if not ok:
+            return False
+        self.classical.reset_streak()
+        self._since_loop = 0
+        return True
+
+    # --- plausibility and consistency ---------------------------------------------------------------
+    def _path_between(self, poses: dict[int, np.ndarray], a: int, b: int) -> float:
+        fs = [f for f in sorted(poses) if a <= f <= b]
+        c = np.array([poses[f][:3, 3] for f in fs])
+        return float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()) if len(c) > 1 else 0.0
+
+    def _disagreement(self, T_i: np.ndarray, T_j: np.ndarray, c: LoopConstraint) -> tuple[float, float]:
+        """Translation (map units, in frame i) and rotation (deg) between the estimate and the constraint."""
+        rel = np.linalg.inv(T_i) @ T_j
+        return (float(np.linalg.norm(rel[:3, 3] - c.translation)),
+                rotation_angle_deg(rel[:3, :3].T @ c.rotation))
+
+    def _allowed(self, path: float) -> tuple[float, float]:
+        return self.cfg.max_drift_fraction * path, self.cfg.max_drift_deg
+
+    def _implausible(self, backend, c: LoopConstraint) -> str:
+        """Why the correction this loop implies exceeds what the distance travelled lets drift, or ''."""
+        frames = backend.frame_ids()
+        poses = backend.poses_wc([f for f in frames if c.frame_i <= f <= c.frame_j])
+        path = self._path_between(poses, c.frame_i, c.frame_j)
+        dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
+        max_t, max_r = self._allowed(path)
+        if not (np.isfinite(c.scale) and abs(math.log(c.scale)) <= math.log(self.cfg.max_scale_drift)):
+            return f"scale change {c.scale:.3f} beyond {self.cfg.max_scale_drift}"
+        if dt > max_t:
+            return f"translation disagreement {dt:.2f} > {max_t:.2f} (drift allowed over {path:.1f} of path)"
+        if dr > max_r:
+            return f"rotation disagreement {dr:.1f} deg > {max_r:.1f} deg"
+        return ""
+
+    # --- correction ---------------------------------------------------------------------------------
+    def _correct(self, backend, frontend, c: LoopConstraint, score: float) -> bool:
+        """Pose graph over every kept loop and the new one; re-seed the backend with its solution.
+
+        Loops must agree with one another: after solving, a loop whose whitened residual exceeds
+        LOOP_RESIDUAL_MAX conflicts. The side with fewer inliers loses: the new loop is rejected (nothing
+        changes), or the older conflicting loops are removed from the backend by factor index and the graph
+        is solved again without them. Returns whether the new loop was applied.
+        """
+        t0 = time.perf_counter()
+        poses = backend.estimate().poses_wc
+        live = [l for l in self.loops if not l.removed]
+        result = self.solve_pose_graph(poses, [l.constraint for l in live] + [c])
+        bad = [l for l, r in zip(live, result.loop_residuals[:-1]) if r > LOOP_RESIDUAL_MAX]
+        if result.loop_residuals[-1] > LOOP_RESIDUAL_MAX or bad:
+            bad = bad or live  # the new loop cannot be satisfied together with the kept ones
+            if any(l.constraint.inliers >= c.inliers for l in bad):
+                log.info("loop %d-%d (%d inliers) rejected: conflicts with the loops kept (residual %.1f)",
+                         c.frame_i, c.frame_j, c.inliers, result.loop_residuals[-1])
+                self.rejected.append(dict(frame_i=c.frame_i, frame_j=c.frame_j, inliers=c.inliers,
+                                          reason="conflicts with kept loops"))
+                self.timings["pose_graph"].append(time.perf_counter() - t0)
+                return False
+            for l in bad:
+                self._remove(backend, l, f"conflicts with the better loop {c.frame_i}-{c.frame_j}")
+            live = [l for l in self.loops if not l.removed]
+            result = self.solve_pose_graph(poses, [l.constraint for l in live] + [c])
+        self.timings["pose_graph"].append(time.perf_counter() - t0)
+        T_new = result.poses_wc[c.frame_j]
+        moved = float(np.linalg.norm(T_new[:3, 3] - poses[c.frame_j][:3, 3]))
+        turned = rotation_angle_deg(T_new[:3, :3].T @ poses[c.frame_j][:3, :3])
+        t0 = time.perf_counter()
+        backend.reseed(result.poses_wc, result.scales)
+        self.timings["reseed"].append(time.perf_counter() - t0)
+        loop = AcceptedLoop(c, score, moved, turned)
+        loop.factor_ids = self._add_loop_factor(backend, c)
+        self.loops.append(loop)
+        log.info("loop closed %d-%d (%s, %d inliers, score %.3f): frame %d moved %.2f, turned %.2f deg; "
+                 "pose graph error %.1f -> %.1f", c.frame_i, c.frame_j, c.source, c.inliers, score, c.frame_j,
+                 moved, turned, result.error_before, result.error_after)
+        window = frontend.window_poses_wc()
+        common = [f for f in window if backend.has_frame(f)]
+        if common:
+            frontend.apply_correction(backend.poses_wc(common))
+        self._check_loops(backend)
+        return True
+
+    def _remove(self, backend, loop: AcceptedLoop, why: str) -> None:
+        c = loop.constraint
+        log.warning("loop %d-%d removed: %s", c.frame_i, c.frame_j, why)
+        if loop.factor_ids:
+            backend.remove_factors(loop.factor_ids)
+        loop.removed = True
+
+    def _add_loop_factor(self, backend, c: LoopConstraint) -> list[int]:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = c.rotation, c.translation
+        ts = max(LOOP_TRANS_SIGMA_MIN, LOOP_TRANS_SIGMA_FRACTION * float(np.linalg.norm(c.translation)))
+        return list(backend.add_pose_constraint(c.frame_i, c.frame_j, T, (LOOP_ROT_SIGMA, ts), robust=True))
+
+    def _check_loops(self, backend) -> None:
+        """Remove (by factor index) every kept loop the corrected map now contradicts."""
+        live = [l for l in self.loops if not l.removed]
+        if not live:
+            return
+        frames = backend.frame_ids()
+        poses = backend.poses_wc(frames)
+        for l in live:
+            c = l.constraint
+            dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
+            max_t, max_r = self._allowed(self._path_between(poses, c.frame_i, c.frame_j))
+            if dt > INCONSISTENT_FACTOR * max_t or dr > INCONSISTENT_FACTOR * max_r:
+                self._remove(backend, l, f"contradicts the map ({dt:.2f}, {dr:.1f} deg)")
+
+    # --- outputs ------------------------------------------------------------------------------------
+    def summary(self, metres_per_unit: float | None = None) -> list[dict[str, Any]]:
+        """Accepted loops (classical, then proximity links) for metrics.json; `metres_per_unit` converts the
+        correction size to metres when ground truth gave the map's scale."""
+        loops = self._archived + self.loops
+        return [l.as_dict(metres_per_unit) for l in loops] + (self.proximity.summary() if self.proximity else [])
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"keyframes_processed": len(self.processed), "rejected": len(self.rejected),
+                               "accepted": sum(not l.removed for l in self.loops),
+                               "removed": sum(l.removed for l in self.loops)}
+        for k, v in self.timings.items():
+            a = np.asarray(v)
+            out[f"{k}_ms_mean"] = float(a.mean() * 1e3)
+            out[f"{k}_ms_max"] = float(a.max() * 1e3)
+            out[f"{k}_calls"] = int(a.size)
+        return out

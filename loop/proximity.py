@@ -1,0 +1,176 @@
+"""Proximity loop closure (DPV-SLAM): old patches re-projected into recent keyframes with the backend's
+estimate; frame pairs where they barely move (mean flow < `proximity_flow_thresh` px) and that are at least
+`min_separation` frames apart and that revisit a place (camera distance < REVISIT_RATIO x the path
+between them, so that the view ahead on a straight road does not count) get edges measured by the frontend's flow estimator, inserted into the
+backend's iSAM2 graph as one batch of reprojection factors on existing landmarks.
+
+Observations of old landmarks are the expensive kind of iSAM2 update (REFERENCE.md), so one round inserts
+one batch of at most `proximity_max_edges` edges over at most `proximity_max_pairs` pairs.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from dinovo_slam.config import LoopConfig
+from dinovo_slam.types import FactorBatch, FlowEstimator, Intrinsics
+
+log = logging.getLogger("dinovo_slam.loop")
+
+MIN_VISIBLE = 8  # an old keyframe's patches visible in the recent one, for its mean flow to count
+MIN_EDGES_PER_PAIR = 8  # a pair whose flow estimator finds fewer is skipped
+NMS_RADIUS = 1  # keyframes: a linked pair suppresses its neighbours (DPV-SLAM's +-1)
+BORDER_PX = 8
+REVISIT_RATIO = 0.2  # a pair's camera distance must be below this fraction of the path between them
+
+
+@dataclass
+class ProximityEdge:
+    frame_i: int  # old keyframe (host of the patches)
+    frame_j: int  # recent keyframe (target)
+    edges: int
+    flow_px: float
+    factor_ids: list[int]
+
+    def as_dict(self) -> dict:
+        return dict(frame_i=self.frame_i, frame_j=self.frame_j, inliers=self.edges, source="proximity",
+                    flow_px=round(self.flow_px, 2))
+
+
+class ProximityDetector:
+    def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> None:
+        self.cfg = cfg
+        self.intr = intrinsics
+        self.flow = flow
+        self.images: dict[int, np.ndarray] = {}
+        self.links: list[ProximityEdge] = []
+        self._linked: set[tuple[int, int]] = set()
+        self.rounds = 0
+
+    def observe(self, fid: int, gray: np.ndarray) -> None:
+        self.images[fid] = gray
+
+    def forget(self, fid: int) -> None:
+        self.images.pop(fid, None)
+
+    def observed(self) -> list[int]:
+        return list(self.images)
+
+    def clear(self) -> None:
+        self._linked.clear()
+
+    def _project(self, T_wc: np.ndarray, P_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        P = (P_w - T_wc[:3, 3]) @ T_wc[:3, :3]
+        z = P[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.c_[self.intr.fx * P[:, 0] / z + self.intr.cx, self.intr.fy * P[:, 1] / z + self.intr.cy]
+        return uv, z
+
+    def _inside(self, uv: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        w, h = size
+        return (z > 0) & np.isfinite(uv).all(1) & (uv[:, 0] >= BORDER_PX) & (uv[:, 0] < w - BORDER_PX) & \
+            (uv[:, 1] >= BORDER_PX) & (uv[:, 1] < h - BORDER_PX)
+
+    def run(self, backend, processed: list[int], hosted: dict[int, tuple[np.ndarray, np.ndarray]]) -> int:
+        """One proximity round over the last `proximity_every` processed keyframes. Returns edges added."""
+        if self.flow is None or len(processed) < 2:
+            return 0
+        self.rounds += 1
+        cfg = self.cfg
+        recent = [f for f in processed[-cfg.proximity_every:] if f in self.images and backend.has_frame(f)]
+        if not recent:
+            return 0
+        newest = recent[-1]
+        for f in [f for f in self.images if f < newest - cfg.proximity_lookback]:  # bounded memory
+            del self.images[f]
+        old = [f for f in processed if newest - cfg.proximity_lookback <= f <= newest - cfg.min_separation
+               and f in hosted and f in self.images and backend.has_frame(f)]
+        if not old:
+            return 0
+        size = (self.images[newest].shape[1], self.images[newest].shape[0])
+        span = [f for f in processed if old[0] <= f and backend.has_frame(f)]
+        poses = backend.poses_wc(span)
+        centres = np.array([poses[f][:3, 3] for f in span])
+        arc = dict(zip(span, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))]))
+        pts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        for i in old:
+            pids, xy = hosted[i]
+            keep, P = [], []
+            for k, p in enumerate(pids.tolist()):
+                try:
+                    P.append(backend.point_w(p))
+                    keep.append(k)
+                except KeyError:
+                    continue
+            if len(keep) >= MIN_VISIBLE:
+                pts[i] = (pids[keep], xy[keep], np.asarray(P))
+        scored: list[tuple[float, int, int]] = []
+        for j in recent:
+            for i, (pids, xy, P) in pts.items():
+                if j - i < cfg.min_separation or (i, j) in self._linked:
+                    continue
+                # a revisit, not the view ahead on a straight road: the cameras are much closer than the
+                # path between them
+                if np.linalg.norm(poses[i][:3, 3] - poses[j][:3, 3]) > REVISIT_RATIO * (arc[j] - arc[i]):
+                    continue
+                uv, z = self._project(poses[j], P)
+                vis = self._inside(uv, z, size)
+                if vis.sum() < MIN_VISIBLE:
+                    continue
+                flow = float(np.linalg.norm(uv[vis] - xy[vis], axis=1).mean())
+                if flow < cfg.proximity_flow_thresh:
+                    scored.append((flow, i, j))
+        scored.sort()
+        chosen: list[tuple[float, int, int]] = []
+        order = {f: k for k, f in enumerate(processed)}
+        for flow, i, j in scored:  # non-maximum suppression in keyframe order
+            if any(abs(order[i] - order[a]) <= NMS_RADIUS and abs(order[j] - order[b]) <= NMS_RADIUS
+                   for _, a, b in chosen):
+                continue
+            chosen.append((flow, i, j))
+            if len(chosen) >= cfg.proximity_max_pairs:
+                break
+        parts = []
+        budget = cfg.proximity_max_edges
+        for flow, i, j in chosen:
+            pids, xy, P = pts[i]
+            uv, z = self._project(poses[j], P)
+            vis = self._inside(uv, z, size)
+            if vis.sum() < MIN_VISIBLE:
+                continue
+            got, w = self.flow(self.images[i], self.images[j], xy[vis], uv[vis])
+            ok = (w.min(axis=1) >= 0.05) & np.isfinite(got).all(1)
+            if ok.sum() < MIN_EDGES_PER_PAIR:
+                continue
+            n = min(int(ok.sum()), budget)
+            sel = np.flatnonzero(ok)[:n]
+            parts.append((i, j, pids[vis][sel], got[sel], w[sel], flow))
+            budget -= n
+            if budget <= 0:
+                break
+        if not parts:
+            return 0
+        host = np.concatenate([np.full(len(p[2]), p[0], np.int64) for p in parts])
+        tgt = np.concatenate([np.full(len(p[2]), p[1], np.int64) for p in parts])
+        z0 = np.zeros((0,), np.int64)
+        batch = FactorBatch(host, np.concatenate([p[2] for p in parts]).astype(np.int64), tgt,
+                            np.concatenate([p[3] for p in parts]), np.concatenate([p[4] for p in parts]),
+                            z0, z0, np.zeros((0, 2)), np.zeros((0,)), np.zeros((0, 3), np.uint8))
+        try:
+            ids = list(backend.add(batch))
+        except ValueError as exc:  # the backend validates the batch and changes nothing
+            log.warning("proximity edges not inserted: %s", exc)
+            return 0
+        # factor ids come back in edge order (only edges at or above the backend's min weight are inserted)
+        for i, j, pid, _, _, flow in parts:
+            self._linked.add((i, j))
+            self.links.append(ProximityEdge(i, j, len(pid), flow, []))
+        self.links[-1].factor_ids = ids  # the round's factors (removable together)
+        log.info("proximity: %d edges over %d pairs (%s)", len(host), len(parts),
+                 ", ".join(f"{p[0]}-{p[1]}" for p in parts))
+        return int(len(host))
+
+    def summary(self) -> list[dict]:
+        return [l.as_dict() for l in self.links]

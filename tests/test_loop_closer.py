@@ -1,0 +1,213 @@
+"""The classical loop chain (retrieval, consistency, verification, plausibility, correction) on constructed
+input with ground truth: a loop of 130 keyframes whose 'streets' repeat the same four places three times
+(identical modules, as in the `aliasing` world) and end where they began.
+
+The map is a fake backend: drifted poses, and map points on a plane 8 units in front of every camera (what
+the real backend's patches would give). Every accepted loop is checked against the ground-truth poses.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dinovo_slam.backend.pose_graph import optimize_pose_graph
+from dinovo_slam.config import LoopConfig
+from dinovo_slam.loop.closer import LoopCloser
+from dinovo_slam.loop.vocabulary import train_vocabulary
+from dinovo_slam.types import Estimate, FactorBatch, Frame, Intrinsics
+
+W, H, F = 320, 160, 200.0
+INTR = Intrinsics(F, F, (W - 1) / 2, (H - 1) / 2)
+BLOCK, PLACES, N = 10, 4, 130  # 10 keyframes per place; place = block % 4; frames 120.. revisit 0..
+STEP = 2.0  # map units per keyframe
+SHIFT_PX = STEP * F / 8.0 / 4.0  # image shift per keyframe (sideways camera, plane at depth 8)
+DEPTH = 8.0
+GRID = 8  # px between map observations
+
+
+def place_texture(k: int) -> np.ndarray:
+    rng = np.random.default_rng(500 + k)
+    img = np.full((H, W + int(SHIFT_PX * BLOCK) + 8), 120, np.uint8)
+    for _ in range(160):
+        x, y = int(rng.integers(0, img.shape[1])), int(rng.integers(0, H))
+        c = int(rng.integers(0, 256))
+        if rng.random() < 0.5:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(4, 30)), y + int(rng.integers(4, 30))), c, -1)
+        else:
+            cv2.circle(img, (x, y), int(rng.integers(3, 14)), c, -1)
+    return img
+
+
+TEXTURES = [place_texture(k) for k in range(PLACES)]
+
+
+def image(k: int) -> np.ndarray:
+    kk = k % 120
+    tex = TEXTURES[(kk // BLOCK) % PLACES]
+    x = int(round(SHIFT_PX * (kk % BLOCK)))
+    return np.ascontiguousarray(tex[:, x:x + W])
+
+
+def gt_pose(k: int) -> np.ndarray:
+    """A circle of 120 keyframes (then around again); the camera looks outwards, to the side of travel."""
+    a = 2 * np.pi * (k % 120) / 120
+    r = 120 * STEP / (2 * np.pi)
+    T = np.eye(4)
+    c, s = np.cos(a), np.sin(a)
+    T[:3, :3] = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    T[:3, 3] = [r * np.sin(a), 0.0, -r * np.cos(a)]
+    return T
+
+
+def drift(k: int) -> np.ndarray:
+    """The map's error: a slow yaw and a sideways offset that grow along the loop (about 3 units at the end)."""
+    a = 0.0004 * k
+    D = np.eye(4)
+    D[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    D[:3, 3] = [0.02 * k, 0.0, 0.0]
+    return D
+
+
+class FakeBackend:
+    def __init__(self) -> None:
+        self.poses: dict[int, np.ndarray] = {}
+        self.points: dict[int, np.ndarray] = {}
+        self.constraints: list[tuple[int, int]] = []
+        self.removed: list[int] = []
+        self.reseeds = 0
+
+    def add_frame(self, k: int) -> FactorBatch:
+        self.poses[k] = drift(k) @ gt_pose(k)
+        u, v = np.meshgrid(np.arange(4, W - 4, GRID), np.arange(4, H - 4, GRID))
+        xy = np.c_[u.ravel(), v.ravel()].astype(float)
+        P_c = np.c_[(xy[:, 0] - INTR.cx) / F * DEPTH, (xy[:, 1] - INTR.cy) / F * DEPTH, np.full(len(xy), DEPTH)]
+        P_w = P_c @ self.poses[k][:3, :3].T + self.poses[k][:3, 3]
+        ids = np.arange(len(xy)) + 10_000 * k
+        for i, p in zip(ids, P_w):
+            self.points[int(i)] = p
+        z = np.zeros((0,), np.int64)
+        return FactorBatch(z, z, z, np.zeros((0, 2)), np.zeros((0, 2)), ids, np.full(len(ids), k), xy,
+                           np.full(len(ids), 1 / DEPTH), np.zeros((len(ids), 3), np.uint8))
+
+    def has_frame(self, f: int) -> bool:
+        return f in self.poses
+
+    def frame_ids(self) -> list[int]:
+        return sorted(self.poses)
+
+    def pose_wc(self, f: int) -> np.ndarray:
+        return self.poses[f]
+
+    def poses_wc(self, fs) -> dict[int, np.ndarray]:
+        return {int(f): self.poses[int(f)] for f in fs}
+
+    def point_w(self, p: int) -> np.ndarray:
+        return self.points[p]
+
+    def estimate(self) -> Estimate:
+        return Estimate(dict(self.poses), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3), np.uint8))
+
+    def reseed(self, poses, scales) -> None:
+        self.reseeds += 1
+        self.poses.update({int(f): np.asarray(T) for f, T in poses.items()})
+
+    def add_pose_constraint(self, i, j, T, sigmas, robust=False) -> list[int]:
+        self.constraints.append((i, j))
+        return [len(self.constraints) - 1]
+
+    def remove_factors(self, ids) -> None:
+        self.removed += list(ids)
+
+
+class FakeFrontend:
+    def window_poses_wc(self) -> dict[int, np.ndarray]:
+        return {}
+
+    def apply_correction(self, poses) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def run():
+    vocab = train_vocabulary([image(k) for k in range(0, 120, 8)], words=64, seed=0)
+    cfg = LoopConfig(classical=True, retrieval_separation=30, retrieval_score=0.04, temporal_consistency=3,
+                     min_inliers=30, loop_cooldown=5)
+    closer = LoopCloser(cfg, INTR, optimize_pose_graph)
+    closer.classical.vocab = vocab
+    closer.classical.clear_database()
+    backend, frontend = FakeBackend(), FakeFrontend()
+    for k in range(N):
+        rgb = np.repeat(image(k)[:, :, None], 3, axis=2)
+        closer.observe_frame(Frame(k, 0.1 * k, rgb, INTR))
+        closer.observe_batch(backend.add_frame(k))
+        closer.after_update(backend, frontend)
+    return closer, backend
+
+
+def gt_distance(i: int, j: int) -> float:
+    return float(np.linalg.norm(gt_pose(i)[:3, 3] - gt_pose(j)[:3, 3]))
+
+
+def test_no_false_loop_among_identical_places(run) -> None:
+    closer, _ = run
+    aliased = [r for r in closer.rejected if "disagreement" in r.get("reason", "")]
+    assert aliased, "the repeated places must reach verification (otherwise this test proves nothing)"
+    for r in aliased:
+        assert gt_distance(r["frame_i"], r["frame_j"]) > 20.0  # what plausibility caught were aliases
+    for loop in closer.loops:
+        c = loop.constraint
+        assert gt_distance(c.frame_i, c.frame_j) < 1.0, (c.frame_i, c.frame_j)
+
+
+def test_the_true_revisit_is_closed(run) -> None:
+    closer, backend = run
+    assert closer.loops, closer.rejected[-5:]
+    c = closer.loops[0].constraint
+    assert c.frame_j >= 120 and c.frame_i < BLOCK
+    assert backend.reseeds == len(closer.loops) and len(backend.constraints) == len(closer.loops)
+    # the correction undid the drift at the revisit: the loop's frames now sit where ground truth has them
+    rel = np.linalg.inv(backend.poses[c.frame_i]) @ backend.poses[c.frame_j]
+    assert np.linalg.norm(rel[:3, 3]) < 0.3
+    summary = closer.summary()
+    assert summary[0]["source"] == "classical" and summary[0]["inliers"] >= 30
+
+
+def test_a_loop_the_map_later_contradicts_is_removed_by_factor_index() -> None:
+    from dinovo_slam.loop.closer import AcceptedLoop
+    from dinovo_slam.types import LoopConstraint
+
+    closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
+    backend = FakeBackend()
+    for k in range(0, 60, 2):
+        backend.poses[k] = gt_pose(k)
+    rel = np.linalg.inv(gt_pose(0)) @ gt_pose(58)
+    good = AcceptedLoop(LoopConstraint(0, 58, rel[:3, :3], rel[:3, 3], 1.0, 40, "classical"), 0.5, 0, 0, [7])
+    wrong = AcceptedLoop(LoopConstraint(0, 40, np.eye(3), np.zeros(3), 1.0, 40, "classical"), 0.5, 0, 0, [9])
+    closer.loops = [good, wrong]
+    closer._check_loops(backend)
+    assert backend.removed == [9] and wrong.removed and not good.removed
+    assert closer.stats()["removed"] == 1
+
+
+def test_conflicting_loops_keep_the_better_supported_one() -> None:
+    from dinovo_slam.loop.closer import AcceptedLoop
+    from dinovo_slam.types import LoopConstraint
+
+    closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
+    backend = FakeBackend()
+    for k in range(0, 120, 2):
+        backend.poses[k] = gt_pose(k)
+
+    def loop(j: int, scale: float, inliers: int) -> LoopConstraint:
+        rel = np.linalg.inv(gt_pose(0)) @ gt_pose(j)
+        return LoopConstraint(0, j, rel[:3, :3], rel[:3, 3], scale, inliers, "classical")
+
+    assert closer._correct(backend, FakeFrontend(), loop(110, 1.0, 40), 0.5)
+    # a weaker loop claiming a 25 % scale change at nearly the same place conflicts: rejected
+    assert not closer._correct(backend, FakeFrontend(), loop(112, 1.25, 35), 0.5)
+    assert len(closer.loops) == 1 and backend.removed == []
+    # a stronger one that conflicts with the first replaces it (its factors leave the backend)
+    assert closer._correct(backend, FakeFrontend(), loop(114, 1.25, 90), 0.5)
+    assert closer.loops[0].removed and backend.removed == closer.loops[0].factor_ids
+    assert not closer.loops[1].removed

@@ -1,0 +1,105 @@
+"""Proximity loop edges on constructed input: a textured plane seen by an old and a recent keyframe.
+
+The backend (a fake) holds the old keyframe's patches on the plane and slightly wrong poses; the detector
+must link the pair whose predicted flow is small, measure the edges with the frontend's LK flow estimator
+at the true pixels, and leave alone pairs too close in time or whose views do not overlap.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dinovo_slam.config import FrontendConfig, LoopConfig
+from dinovo_slam.frontend.classical import ClassicalFrontend
+from dinovo_slam.loop.proximity import ProximityDetector
+from dinovo_slam.types import FactorBatch, Intrinsics
+
+W, H, F, DEPTH = 320, 160, 200.0, 10.0
+INTR = Intrinsics(F, F, (W - 1) / 2, (H - 1) / 2)
+TRUE_SHIFT_PX = 4.0  # the recent camera sits 4 px (0.2 units) to the right of the old one
+PRED_ERROR_PX = 2.0  # the map believes 2 px less
+
+
+def texture() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return cv2.GaussianBlur((rng.random((H, W + 40)) * 255).astype(np.uint8), (7, 7), 2.0)
+
+
+def pose_x(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+AWAY = pose_x(25.0)  # a keyframe between the two, far away: the path went round a block
+
+
+class FakeBackend:
+    def __init__(self, poses: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> None:
+        self.poses, self.points, self.batches = poses, points, []
+
+    def has_frame(self, f):
+        return f in self.poses
+
+    def poses_wc(self, fs):
+        return {f: self.poses[f] for f in fs}
+
+    def point_w(self, p):
+        return self.points[p]
+
+    def add(self, batch: FactorBatch):
+        self.batches.append(batch)
+        return list(range(batch.num_edges))
+
+
+@pytest.fixture()
+def scene():
+    tex = texture()
+    old_img = tex[:, 20:20 + W].copy()
+    new_img = tex[:, 20 + int(TRUE_SHIFT_PX):20 + int(TRUE_SHIFT_PX) + W].copy()  # content moves left
+    u, v = np.meshgrid(np.arange(30, W - 30, 20), np.arange(30, H - 30, 20))
+    xy = np.c_[u.ravel(), v.ravel()].astype(float)
+    pts = {i: np.array([(x - INTR.cx) / F * DEPTH, (y - INTR.cy) / F * DEPTH, DEPTH]) for i, (x, y) in enumerate(xy)}
+    step = (TRUE_SHIFT_PX - PRED_ERROR_PX) * DEPTH / F
+    return old_img, new_img, xy, pts, step
+
+
+def detector(cfg: LoopConfig) -> ProximityDetector:
+    flow = ClassicalFrontend(FrontendConfig(), INTR).flow_estimator()
+    return ProximityDetector(cfg, INTR, flow)
+
+
+def test_links_the_overlapping_pair_at_the_measured_pixels(scene) -> None:
+    old_img, new_img, xy, pts, step = scene
+    cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0)
+    det = detector(cfg)
+    det.observe(0, old_img)
+    det.observe(100, new_img)
+    backend = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(step)}, pts)
+    n = det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)})
+    assert n == len(backend.batches[0].host) and n >= 0.8 * len(xy)
+    b = backend.batches[0]
+    assert set(b.host.tolist()) == {0} and set(b.target_frame.tolist()) == {100}
+    assert b.new_patch_ids.size == 0  # observations of landmarks already in the map
+    expected = xy[b.patch_ids] - [TRUE_SHIFT_PX, 0.0]
+    np.testing.assert_allclose(b.target_xy, expected, atol=0.3)  # LK found the truth, not the prediction
+    assert det.summary()[0]["frame_i"] == 0 and det.summary()[0]["source"] == "proximity"
+    # a second round does not link the same pair again
+    assert det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)}) == 0
+
+
+def test_no_link_when_too_close_in_time_or_far_in_view(scene) -> None:
+    old_img, new_img, xy, pts, step = scene
+    cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0)
+    det = detector(cfg)
+    det.observe(0, old_img)
+    det.observe(20, new_img)
+    hosted = {0: (np.arange(len(xy)), xy)}
+    assert det.run(FakeBackend({0: pose_x(0.0), 20: pose_x(step)}, pts), [0, 20], hosted) == 0  # 20 < 30 apart
+    det.observe(100, new_img)
+    far = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(3.0)}, pts)  # 60 px predicted flow
+    assert det.run(far, [0, 50, 100], hosted) == 0 and not far.batches
+    # the view ahead: close in flow, but the path between the frames is no longer than their distance
+    ahead = FakeBackend({0: pose_x(0.0), 100: pose_x(step)}, pts)
+    assert det.run(ahead, [0, 100], hosted) == 0 and not ahead.batches
