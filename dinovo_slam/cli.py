@@ -194,8 +194,16 @@ def train(
     typer.echo(f"trained to step {result.steps} in {result.wall_s:.0f} s; weights: {result.out_dir / 'weights.pt'}")
 
 
+def _terminate_like_interrupt(signum, frame) -> None:
+    # a batch scheduler's time limit (SIGTERM) gets what Ctrl-C gets: the run so far is written, exit 130
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     """Console entry point: package errors print one clear line and exit 2."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate_like_interrupt)
     try:
         code = app(standalone_mode=False)
         sys.exit(code or 0)

@@ -100,6 +100,9 @@ def save_checkpoint(path: str | Path, net: nn.Module, extra: dict | None = None,
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(ckpt, f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; a checkpoint is meant to be shared like any file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

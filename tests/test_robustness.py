@@ -207,11 +207,18 @@ def dinovo_cmd(*args) -> list[str]:
     return [*exe, *map(str, args)]
 
 
-def test_sigint_mid_run_leaves_trajectory_config_and_log_and_exits_130(drive, tmp_path):
+def _default_sigint() -> None:
+    # a test run in the background of a non-interactive shell inherits SIGINT ignored (POSIX), and Python
+    # then never raises KeyboardInterrupt: give the child the disposition a terminal user's process has
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sigint_mid_run_leaves_trajectory_config_and_log_and_exits_130(drive, tmp_path, sig):
     out = tmp_path / "out"
     proc = subprocess.Popen(dinovo_cmd("run", drive, "--out", out, "--set", "output.save_plot=false"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, MPLBACKEND="Agg"))
+                            env=dict(os.environ, MPLBACKEND="Agg"), preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 120
         log_file = None
@@ -223,7 +230,7 @@ def test_sigint_mid_run_leaves_trajectory_config_and_log_and_exits_130(drive, tm
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.2)
         assert log_file is not None, "the run never initialised"
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:

@@ -158,7 +158,8 @@ def run_training(cfg: Config, out: Path | None = None, resume: Path | None = Non
         g = torch.Generator().manual_seed(seed * 1_000_003 + step)  # patch choice depends on the step only
         return clip_loss(model, clip, step, obj, g)
 
-    logger = _Logger(out_dir, t.steps, t.tensorboard and dist.is_main, t.log_every) if dist.is_main else None
+    last_step = t.steps if max_steps is None else min(t.steps, state.step + max_steps)
+    logger = _Logger(out_dir, last_step, t.tensorboard and dist.is_main, t.log_every) if dist.is_main else None
     extra: dict[str, Any] = {"config": cfg.model_dump(mode="json")}
     t0 = time.perf_counter()
     try:
