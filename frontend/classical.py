@@ -25,6 +25,7 @@ from .patch_graph import PatchGraph
 from .projective import transform_and_project, unproject_patches
 from .selector import select_patches
 from .structure import structure_prior
+from .window_outputs import WindowOutputs
 
 log = logging.getLogger("dinovo_slam.frontend")
 
@@ -49,7 +50,7 @@ INIT_PATCH_FACTOR = 3  # keyframes before initialisation get this many times mor
 #                        geometry rests on the tracks of the first keyframe alone
 
 
-class ClassicalFrontend:
+class ClassicalFrontend(WindowOutputs):
     def __init__(self, cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "cpu", seed: int = 0) -> None:
         self.cfg = cfg
         self.K = intrinsics.as_array()
@@ -558,40 +559,7 @@ class ClassicalFrontend:
         hosts = sorted(set(int(h) for h in g.p_host))
         return g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
 
-    # --- outputs -------------------------------------------------------------------------------------
-    def _all_poses_wc(self) -> dict[int, np.ndarray]:
-        out = {f: inv_pose(T) for f, T in self.graph.retired_cw.items()}
-        out.update({f: inv_pose(T) for f, T in self.graph.pose_cw.items()})
-        return out
-
-    def keyframe_poses_wc(self) -> dict[int, np.ndarray]:
-        return self._all_poses_wc()
-
-    def window_poses_wc(self) -> dict[int, np.ndarray]:
-        return {f: inv_pose(T) for f, T in self.graph.pose_cw.items()}
-
-    def trajectory_wc(self, keyframe_poses_wc: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
-        key = self._all_poses_wc()
-        if keyframe_poses_wc:
-            key.update({f: T for f, T in keyframe_poses_wc.items() if f in key})
-        out: dict[int, np.ndarray] = {}
-
-        def resolve(f: int, depth: int = 0) -> np.ndarray:
-            if f in out:
-                return out[f]
-            if f in key:
-                out[f] = key[f]
-            elif f in self.nonkey and depth < 10_000:
-                ref, rel_cw = self.nonkey[f]
-                out[f] = inv_pose(rel_cw @ inv_pose(resolve(ref, depth + 1)))
-            else:
-                out[f] = np.eye(4)
-            return out[f]
-
-        for f in self.order:
-            resolve(f)
-        return {f: out[f] for f in self.order}
-
+    # --- outputs: keyframe, window and per-frame poses come from WindowOutputs ---------------------------
     def flow_estimator(self):
         """The frontend's flow/weight measurement between two arbitrary images (proximity loop edges):
         the same pyramidal LK, forward-backward and photometric weights as tracking."""
@@ -608,20 +576,6 @@ class ClassicalFrontend:
             return res.xy, np.repeat(res.weight[:, None], 2, axis=1)
 
         return measure
-
-    def apply_correction(self, poses_wc: dict[int, np.ndarray]) -> None:
-        """Set live keyframes known to `poses_wc`; move the others rigidly with the newest corrected one."""
-        g = self.graph
-        common = [f for f in g.keyframes if f in poses_wc]
-        if not common:
-            return
-        anchor = common[-1]
-        correction = poses_wc[anchor] @ g.pose_cw[anchor]  # T_wc_new @ T_cw_old
-        for f in g.keyframes:
-            if f in poses_wc:
-                g.pose_cw[f] = inv_pose(poses_wc[f])
-            else:
-                g.pose_cw[f] = inv_pose(correction @ inv_pose(g.pose_cw[f]))
 
     def stats(self) -> dict[str, float]:
         return {**{f"{k}_s": v for k, v in self.timings.items()}, "keyframes_live": len(self.graph.keyframes),

@@ -25,20 +25,9 @@ from dinovo_slam.trajectory import read_trajectory
 DRIVE_FRAMES, RUN_FRAMES, DEMO_FRAMES = 150, 40, 25
 
 
-def cached_drive(tmp_path_factory) -> Path:
-    """The 150-frame drive, rendered once per test session (shared by the files that use it)."""
-    from dinovo_slam.synth import render_world
-
-    root = tmp_path_factory.getbasetemp() / f"drive{DRIVE_FRAMES}-s0"
-    seq = root / "sequences" / "00"
-    if not (seq / "times.txt").is_file() or len(list((seq / "image_2").glob("*.png"))) < DRIVE_FRAMES:
-        return render_world("driving_loop", root, frames=DRIVE_FRAMES, seed=0)
-    return seq
-
-
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory) -> Path:
-    drive = cached_drive(tmp_path_factory)
+def run_dir(tmp_path_factory, drive150) -> Path:
+    drive = drive150
     cfg = load_config("default", ["output.save_plot=false", f"data.end={RUN_FRAMES}"])
     result = Pipeline(cfg, drive, tmp_path_factory.mktemp("export_run"), show_progress=False).run()
     assert result.metrics["initialized"] and result.status == "ok"
@@ -46,12 +35,12 @@ def run_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def gt_depth(tmp_path_factory, run_dir):
+def gt_depth(drive150, run_dir):
     """Ground-truth poses and depth maps of the frames the run used."""
     from dinovo_slam.data import open_sequence
 
     cfg = load_config("default", [f"data.end={RUN_FRAMES}"])
-    seq = open_sequence(cached_drive(tmp_path_factory), cfg.data)
+    seq = open_sequence(drive150, cfg.data)
     return {f.index: (f.pose_wc, f.depth) for f in seq}
 
 
@@ -202,11 +191,11 @@ def test_colmap_parser_names_file_and_line(tmp_path):
         read_points3d(f)
 
 
-def test_demo_runs_both_presets_and_leaves_map_and_plot(tmp_path_factory, tmp_path):
+def test_demo_runs_both_presets_and_leaves_map_and_plot(drive150, tmp_path):
     """The demo on the cached 150-frame drive (first 25 frames): without and with loop closure."""
     from dinovo_slam.demo import run_demo
 
-    drive_root = cached_drive(tmp_path_factory).parents[1]
+    drive_root = drive150.parents[1]
     (tmp_path / "worlds").mkdir()
     os.symlink(drive_root, tmp_path / "worlds" / f"driving_loop-{DRIVE_FRAMES}-s0")  # the cache is used
     lines: list[str] = []

@@ -19,10 +19,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory) -> Path:
-    from dinovo_slam.synth import render_world
-
-    return render_world("driving_loop", tmp_path_factory.mktemp("drive"), frames=150, seed=0)
+def drive(drive150) -> Path:
+    return drive150
 
 
 SAME_PLACE_M = 15.0  # cameras this close, looking the same way, see the same street (modules repeat at 28 m)

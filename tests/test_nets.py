@@ -14,14 +14,6 @@ from dinovo_slam.frontend.nets.vit import Attention, DinoViT, grid_multiple
 MATCH_DIM, CONTEXT_DIM = 128, 384
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These nets are small: one thread is as fast, and far faster when other processes share the cores
-    (two OpenMP threads on a busy 2-core machine made each small conv ~100x slower)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 

@@ -23,10 +23,8 @@ EUROC = SHARED / "euroc_V1_01_easy_head"
 
 
 @pytest.fixture(scope="session")
-def drive(tmp_path_factory) -> Path:
-    from dinovo_slam.synth import render_world
-
-    return render_world("driving_loop", tmp_path_factory.mktemp("drive"), frames=150, seed=0)
+def drive(drive150) -> Path:
+    return drive150
 
 
 def run(data: Path, out: Path, *overrides: str):

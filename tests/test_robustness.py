@@ -28,20 +28,9 @@ DRIVE_FRAMES = 150
 DINOVO = Path(sys.executable).parent / "dinovo"
 
 
-def cached_drive(tmp_path_factory) -> Path:
-    """The 150-frame drive, rendered once per test session (the same folder test_export.py uses)."""
-    from dinovo_slam.synth import render_world
-
-    root = tmp_path_factory.getbasetemp() / f"drive{DRIVE_FRAMES}-s0"
-    seq = root / "sequences" / "00"
-    if not (seq / "times.txt").is_file() or len(list((seq / "image_2").glob("*.png"))) < DRIVE_FRAMES:
-        return render_world("driving_loop", root, frames=DRIVE_FRAMES, seed=0)
-    return seq
-
-
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory) -> Path:
-    return cached_drive(tmp_path_factory)
+def drive(drive150) -> Path:
+    return drive150
 
 
 def copy_sequence(seq: Path, dst: Path, frames: int | None = None) -> Path:

@@ -18,14 +18,6 @@ from dinovo_slam.frontend.weights import (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These nets are small: one thread is as fast, and far faster when other processes share the cores
-    (two OpenMP threads on a busy 2-core machine made each small conv ~100x slower)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 # ---- the official key lists, written down from Depth-Anything-V2 (depth_anything_v2/dinov2.py, dpt.py,
