@@ -86,8 +86,8 @@ def build_training_net(cfg: Config):
 class _Logger:
     """Console (with ETA), a JSON-lines log and TensorBoard (when installed)."""
 
-    def __init__(self, out_dir: Path, total: int, use_tensorboard: bool, every: int) -> None:
-        self.every, self.total = every, total
+    def __init__(self, out_dir: Path, total: int, use_tensorboard: bool, every: int, world_size: int = 1) -> None:
+        self.every, self.total, self.world_size = every, total, world_size
         self.file = open(out_dir / "train_log.jsonl", "a")
         self.tb = None
         if use_tensorboard:
@@ -101,7 +101,7 @@ class _Logger:
     def __call__(self, step: int, rec: dict[str, float]) -> None:
         if step % self.every and step != self.total:
             return
-        self.file.write(json.dumps(rec) + "\n")
+        self.file.write(json.dumps({**rec, "world_size": self.world_size}) + "\n")  # processes training
         self.file.flush()
         if self.tb is not None:
             for k, v in rec.items():
@@ -136,7 +136,11 @@ def run_training(cfg: Config, out: Path | None = None, resume: Path | None = Non
     out_dir = Path(out or t.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     roots = [Path(p) for p in t.data]
+    if dist.world_size > 1 and not dist.is_main:
+        tdist.barrier()  # rank 0 renders the shared synthetic cache alone; the others then reuse its renders
     roots += synthetic_sequences(t.synthetic, out_dir.parent / "synthetic-cache", t.synthetic_size)
+    if dist.world_size > 1 and dist.is_main:
+        tdist.barrier()
     aug = Augmentation(crop=t.crop) if t.augment else None
     dataset = ClipDataset(roots, clip_length=t.clip_length, augmentation=aug, seed=cfg.runtime.seed)
     net = build_training_net(cfg).to(device)
@@ -159,7 +163,8 @@ def run_training(cfg: Config, out: Path | None = None, resume: Path | None = Non
         return clip_loss(model, clip, step, obj, g)
 
     last_step = t.steps if max_steps is None else min(t.steps, state.step + max_steps)
-    logger = _Logger(out_dir, last_step, t.tensorboard and dist.is_main, t.log_every) if dist.is_main else None
+    logger = (_Logger(out_dir, last_step, t.tensorboard and dist.is_main, t.log_every, dist.world_size)
+              if dist.is_main else None)
     extra: dict[str, Any] = {"config": cfg.model_dump(mode="json")}
     t0 = time.perf_counter()
     try:

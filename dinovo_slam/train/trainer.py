@@ -129,6 +129,28 @@ def clip_order(num_clips: int, seed: int, step: int, dist: Distributed) -> int:
     return int(perm[(k * dist.world_size + dist.rank) % num_clips])
 
 
+def average_gradients(params: list[nn.Parameter], world_size: int) -> None:
+    """Replace every rank's gradients by their mean over the ranks (what DDP's backward does).
+
+    The objective calls the network's parts (`extract`, `update`) rather than the DDP wrapper's forward, so
+    DDP's gradient hooks never fire; without this each rank would follow its own gradients. A parameter
+    without a gradient on a rank counts as zero there; one without a gradient on every rank keeps none.
+    """
+    import torch.distributed as tdist
+
+    if world_size <= 1:
+        return
+    have = torch.tensor([float(p.grad is not None) for p in params], device=params[0].device)
+    tdist.all_reduce(have)
+    for p, n in zip(params, have.tolist()):
+        if n == 0:
+            continue
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        tdist.all_reduce(p.grad)
+        p.grad.div_(world_size)
+
+
 def frozen_names(net: nn.Module, frozen_prefixes: dict[str, int], step: int) -> set[str]:
     """Parameters that stay fixed at `step`: those under a prefix whose freeze lasts beyond it."""
     return {n for n, _ in net.named_parameters()
@@ -165,6 +187,8 @@ def train_loop(state: TrainState, cfg: TrainConfig, dataset, loss_fn: LossFn, ou
             for name, p in base.named_parameters():
                 if name in frozen:
                     p.grad = None  # AdamW skips parameters without a gradient: no update, no weight decay
+            if dist.world_size > 1:
+                average_gradients([p for p in base.parameters() if p.requires_grad], dist.world_size)
             torch.nn.utils.clip_grad_norm_([p for p in base.parameters() if p.grad is not None], cfg.grad_clip)
             state.optimizer.step()
             state.scheduler.step()
