@@ -73,6 +73,7 @@ log = logging.getLogger(__name__)
 
 MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
+MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
 
@@ -883,18 +884,26 @@ class IsamBackend:
         self._record("remove", time.perf_counter() - t0, 0)
 
     def _rebuild(self, values: gtsam.Values, replace: Mapping[int, object], kind: str) -> None:
-        """A new iSAM2 holding every factor the old one held (priors in `replace` swapped), from `values`."""
+        """A new iSAM2 holding every factor the old one held (priors in `replace` swapped), from `values`.
+
+        Should the batch solve throw on a landmark (e.g. one a Sim(3) re-seed left without a usable
+        observation), that landmark's factors are left out (recorded in `failures`) and the rebuild is
+        tried again, up to MAX_REBUILD_DROPS landmarks.
+        """
         held = self._isam.getFactorsUnsafe()
         n = self._n_handles
-        live = np.nonzero(self._h_slot[:n] >= 0)[0]
-        order = live[np.argsort(self._h_slot[live], kind="stable")]
-        graph = gtsam.NonlinearFactorGraph()
-        for h in order.tolist():
-            f = replace.get(h)
-            graph.push_back(f if f is not None else held.at(int(self._h_slot[h])))
-        isam = gtsam.ISAM2(self._params())
-        t0 = time.perf_counter()
-        if graph.size():
+        dropped = 0
+        while True:
+            live = np.nonzero(self._h_slot[:n] >= 0)[0]
+            order = live[np.argsort(self._h_slot[live], kind="stable")]
+            graph = gtsam.NonlinearFactorGraph()
+            for h in order.tolist():
+                f = replace.get(h)
+                graph.push_back(f if f is not None else held.at(int(self._h_slot[h])))
+            isam = gtsam.ISAM2(self._params())
+            t0 = time.perf_counter()
+            if not graph.size():
+                break
             keys = set(graph.keyVector())
             missing = [k for k in keys if not values.exists(k)]
             if missing:
@@ -902,7 +911,28 @@ class IsamBackend:
             try:
                 result = isam.update(graph, _subset(values, keys))
             except Exception as exc:
-                raise BackendError(f"rebuilding iSAM2 failed: {' '.join(str(exc).split())[:300]}") from exc
+                msg = " ".join(str(exc).split())
+                m = _SYMBOL_RE.search(str(exc))
+                if not m or m.group(1) != "l" or dropped >= MAX_REBUILD_DROPS:
+                    raise BackendError(f"rebuilding iSAM2 failed: {msg[:300]}") from exc
+                self._drop_landmark(int(m.group(2)), live, f"{kind}: {msg[:300]}")
+                dropped += 1
+                continue
             self._h_slot[order] = list(result.getNewFactorsIndices())
+            break
         self._isam = isam
         self._record(kind, time.perf_counter() - t0, int(graph.size()))
+
+    def _drop_landmark(self, pid: int, live: np.ndarray, reason: str) -> None:
+        """Leave a landmark out of a rebuild: its factors leave the graph (recorded as failures)."""
+        key = L(pid)
+        hs = live[(self._h_keys[live] == key).any(axis=1)]
+        log.warning("rebuild: landmark l%d left out (%d factors): %s", pid, hs.size, reason[:160])
+        self._h_slot[hs] = -1
+        self._num_factors -= int(hs.size)
+        self._reject("rebuild", hs.tolist(), f"landmark l{pid}: {reason}")
+        self._landmarks.pop(pid, None)
+        self._lm_prior.pop(pid, None)
+        self._dead_keys.add(int(key))
+        if self._initial.exists(key):
+            self._initial.erase(key)

@@ -85,6 +85,14 @@ class BackendConfig(Section):
     robust: Literal["huber", "cauchy", "none"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
     asynchronous: bool = False
+    process: bool = Field(
+        True, description="run the backend and the loop module in a worker process: the frontend never waits "
+                          "for an iSAM2 update or a loop correction (see process_lag_frames)")
+    process_lag_frames: int = Field(
+        30, ge=1, description="with process: what the map worker computed from the batch of frame t (a loop "
+                              "correction) reaches the frontend at frame t + N, which keeps runs "
+                              "deterministic; the frontend waits only if the worker is more than N frames "
+                              "behind (measured: map_worker.wait_s in metrics.json)")
     feedback: bool = Field(False, description="move the frontend window to the backend estimate on large "
                                              "corrections (for loop closure; off: it raised the 600-frame "
                                              "loop ATE from 1.41 m to 3.29 m)")
@@ -126,7 +134,8 @@ class OutputConfig(Section):
 class RuntimeConfig(Section):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     seed: int = Field(0, ge=0)
-    threads: int = Field(0, ge=0, description="torch/OpenCV threads; 0 = all cores")
+    threads: int = Field(0, ge=0, description="torch/OpenCV threads of the frontend; 0 = all cores, less one "
+                                              "for the map worker when backend.process is on")
 
 
 class TrainConfig(Section):

@@ -1,4 +1,8 @@
-"""The SLAM pipeline: reader -> frontend -> backend (-> loop) -> outputs. `run()` is a list of steps.
+"""The SLAM pipeline: reader -> frontend -> map (backend + loop module) -> outputs. `run()` is a list of steps.
+
+The map (dinovo_slam/mapping.py) runs in a worker process by default (`backend.process`): the frontend hands
+it each frozen batch and goes on; a loop correction comes back `backend.process_lag_frames` frames later
+and moves the frontend window then.
 
 Whatever happens (Ctrl-C, an error in the middle), the run folder receives the trajectory so far, the
 effective config, the metrics and the log.
@@ -6,6 +10,7 @@ effective config, the metrics and the log.
 from __future__ import annotations
 
 import logging
+import os
 import random
 import resource
 import time
@@ -51,6 +56,15 @@ def seed_everything(seed: int, threads: int) -> None:
         cv2.setNumThreads(threads)
 
 
+def frontend_threads(cfg: Config) -> int:
+    """`runtime.threads`; its default (0, all cores) leaves one core to the map worker process: on 2 cores
+    the frontend's threads and the worker otherwise contend (measured: 5.7 fps against 8.9 fps)."""
+    if cfg.runtime.threads > 0 or not (cfg.backend.enabled and cfg.backend.process):
+        return cfg.runtime.threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores - 1)
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -77,13 +91,12 @@ class Pipeline:
     def run(self) -> RunResult:
         cfg = self.cfg
         self.sequence = open_sequence(self.data, cfg.data)
-        seed_everything(cfg.runtime.seed, cfg.runtime.threads)
+        seed_everything(cfg.runtime.seed, frontend_threads(cfg))
         self.device = resolve_device(cfg.runtime.device)
         # built before the run folder: missing weights or a bad device leave no empty run behind
         self.frontend = self._build_frontend()
-        self.backend = self._build_backend()
         self.viewer = self._build_viewer()
-        self.loop = self._build_loop()
+        self.map = self._open_map()
         self.run_dir = create_run_folder(self.out or cfg.output.dir or Path("runs") / self.sequence.name)
         self._log_handler = attach_log_file(self.run_dir)
         logging.getLogger("evo").setLevel(logging.WARNING)
@@ -93,12 +106,14 @@ class Pipeline:
         self.gt: dict[int, np.ndarray] = {}
         self.skipped: list[int] = []
         self.feedbacks = 0
+        self.count = 0  # frames tracked so far: the clock of the map worker's lag
         self._start_map_record()
         self.status, self.error = "ok", None
         self.t_start = time.perf_counter()
         try:
             self._process_frames()
             self._hand_over(self.frontend.finish())
+            self._apply_corrections(self.map.drain())
         except KeyboardInterrupt:
             self.status = "interrupted"
             log.warning("interrupted: writing what was computed so far")
@@ -118,36 +133,25 @@ class Pipeline:
 
         return build_frontend(self.cfg.frontend, self.sequence.intrinsics, self.device, self.cfg.runtime.seed)
 
-    def _build_backend(self):
-        if not self.cfg.backend.enabled:
-            return None
-        from .backend import IsamBackend
+    def _open_map(self):
+        from .mapping import open_map
 
-        return IsamBackend(self.cfg.backend, self.sequence.intrinsics)
-
-    # --- loop closure (dinovo_slam.loop): observe frames and batches, correct after backend updates ----------
-    def _build_loop(self):
-        from .loop import build_loop_closer
-
-        solver = None
-        if self.cfg.loop.classical and self.cfg.backend.enabled:
-            from .backend.pose_graph import optimize_pose_graph as solver
-        loop_cfg = self.cfg.loop if self.cfg.backend.enabled else self.cfg.loop.model_copy(
-            update={"classical": False, "proximity": False})  # loops act on the backend's map
         flow = getattr(self.frontend, "flow_estimator", None)
-        return build_loop_closer(loop_cfg, self.sequence.intrinsics, self.cfg.runtime.seed, solver,
-                                 flow() if callable(flow) else None)
+        if self.cfg.backend.feedback and self.cfg.backend.process:
+            log.warning("backend.feedback needs backend.process=false (the backend runs in a worker process): off")
+        return open_map(self.cfg, self.sequence.intrinsics, flow() if callable(flow) else None)
 
-    def _close_loops(self, batch: FactorBatch) -> None:
-        """Hand the batch to the loop module, then let it close loops on the keyframes now in the backend
-        (a correction re-seeds the backend and moves the frontend window)."""
-        self.loop.observe_batch(batch)
-        self.loop.after_update(self.backend, self.frontend)
+    def _apply_corrections(self, corrections) -> None:
+        """Move the frontend window by the map's loop corrections that are due."""
+        from .mapping import move_window
+
+        for c in corrections:
+            move_window(self.frontend, c)
 
     def _report_loops(self, metrics: dict[str, Any]) -> None:
-        if self.loop.enabled:
-            metrics["loop_closures"] = self.loop.summary(metrics.get("sim3_scale"))
-            metrics["loop_stats"] = self.loop.stats()
+        if self.map.loop_enabled:
+            metrics["loop_closures"] = self.map.call("loop_summary", metrics.get("sim3_scale"))
+            metrics["loop_stats"] = self.map.call("loop_stats")
 
     def _process_frames(self) -> None:
         try:
@@ -167,21 +171,24 @@ class Pipeline:
             self.gt[frame.index] = frame.pose_wc
         self.current_frame = frame.index
         self.image_size = self.image_size or (frame.image.shape[1], frame.image.shape[0])
-        self.loop.observe_frame(frame)
+        if self.map.loop_enabled:
+            from .loop.vocabulary import to_gray
+
+            self.map.observe_frame(frame.index, to_gray(frame.image))
         batch = self.frontend.track(frame)
+        self.count += 1
         self._check_frontend_finite(frame.index, batch)
-        self.viewer.on_frame(frame, self.frontend, self.backend)
+        self.viewer.on_frame(frame, self.frontend, self.map if self.cfg.backend.enabled else None)
         self._hand_over(batch)
+        self._apply_corrections(self.map.due(self.count))
         self._follow_reinitialisation()
 
     def _hand_over(self, batch: FactorBatch) -> None:
-        if self.backend is None or batch.num_edges == 0:
+        if not self.cfg.backend.enabled or batch.num_edges == 0:
             return
-        self.backend.add(batch)
+        self.map.submit(batch, self.current_frame, self.count)
         self._record_map(batch)
-        self._check_backend_finite(batch)
-        self._close_loops(batch)
-        if self.cfg.backend.feedback and not self.cfg.backend.asynchronous:
+        if self.cfg.backend.feedback and self.map.backend is not None and not self.cfg.backend.asynchronous:
             self._feed_back()
 
     def _feed_back(self) -> None:
@@ -191,12 +198,13 @@ class Pipeline:
         (e.g. after a loop constraint) must reach the window, or the frontend would keep building on the
         old estimate.
         """
+        backend = self.map.backend
         live = self.frontend.window_poses_wc()
-        common = [f for f in self.backend.frame_ids() if f in live]
+        common = [f for f in backend.frame_ids() if f in live]
         if len(common) < 2:
             return
         ours = {f: live[f] for f in common}
-        theirs = self.backend.poses_wc(common)
+        theirs = backend.poses_wc(common)
         centres = np.array([ours[f][:3, 3] for f in sorted(common)])
         extent = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
         worst = max(float(np.linalg.norm(ours[f][:3, 3] - theirs[f][:3, 3])) for f in common)
@@ -207,12 +215,10 @@ class Pipeline:
 
     # --- outputs -------------------------------------------------------------------------------------
     def _final_keyframe_poses(self) -> dict[int, np.ndarray] | None:
-        if self.backend is None:
+        if not self.cfg.backend.enabled:
             return None
         try:
-            self.backend.flush()
-            current = {f: self.backend.pose_wc(f) for f in self.backend.frame_ids()}
-            return {**self._segment_poses, **current}
+            return self.map.call("keyframe_poses")
         except Exception as exc:  # noqa: BLE001 - fall back to the frontend's own estimate
             log.error("backend estimate unavailable (%s); using the frontend's poses", exc)
             return None
@@ -243,8 +249,11 @@ class Pipeline:
             metrics["keyframes"] = len(self.frontend.keyframe_poses_wc())
             metrics["frontend_stats"] = fstats
             metrics["tracking_lost"] = self._tracking_lost(fstats)
-            if self.backend is not None:
-                metrics["backend_stats"] = self.backend.stats()
+            if self.cfg.backend.enabled:
+                metrics["backend_stats"] = self.map.call("backend_stats")
+                metrics["map_worker"] = self.map.stats()
+                if self.map.mode == "process":
+                    metrics["map_worker"]["peak_rss_mb"] = self.map.call("peak_rss_mb")
             if not metrics["initialized"]:
                 log.warning("the frontend could not initialise (too little motion or texture): "
                             "every frame keeps the first pose")
@@ -289,12 +298,12 @@ class Pipeline:
         return out
 
     def _write_map(self) -> None:
-        if self.backend is None:
+        if not self.cfg.backend.enabled:
             return
-        from .map_io import MAP_FILE, build_map, merge_estimates, save_map, write_ply
+        from .map_io import MAP_FILE, build_map, save_map, write_ply
 
-        est = merge_estimates([*self._segment_maps, self.backend.estimate()])
-        if est.points_w.shape[0] == 0:
+        est = self.map.call("full_estimate")
+        if est is None or est.points_w.shape[0] == 0:
             return
 
         write_ply(self.run_dir / "map.ply", est.points_w, est.point_rgb)
@@ -307,8 +316,6 @@ class Pipeline:
         from .map_io import ObservationLog
 
         self.observations = ObservationLog(self.cfg.backend.min_weight)
-        self._segment_poses: dict[int, np.ndarray] = {}  # final poses of map segments before a tracking loss
-        self._segment_maps: list = []  # their final estimates (for map.ply / map.npz)
         self._reinitialisations = 0
         self.image_size: tuple[int, int] | None = None
         self.current_frame: int | None = None
@@ -336,36 +343,16 @@ class Pipeline:
             if not np.isfinite(T).all():
                 raise EstimateError(f"frame {index}: the frontend's pose guess of keyframe {f} is not finite")
 
-    def _check_backend_finite(self, batch: FactorBatch) -> None:
-        """The backend's poses of the frames a batch touched must stay finite (checked after each add)."""
-        if self.cfg.backend.asynchronous:  # reading back would wait for the worker: checked at the end
-            return
-        from .errors import EstimateError
-
-        frames = sorted(set(batch.pose_guesses_wc) & set(self.backend.frame_ids()))
-        for f, T in self.backend.poses_wc(frames).items():
-            if not np.isfinite(T).all():
-                where = "the end" if self.current_frame is None else f"frame {self.current_frame}"
-                raise EstimateError(f"{where}: the backend's pose of keyframe {f} is not finite")
-
     def _follow_reinitialisation(self) -> None:
         """After the frontend re-initialised (tracking lost), the new map shares no observation with the
-        old one: it gets a backend of its own (own gauge and scale priors, at the frontend's continued
-        poses), and the finished segment's estimate is kept for the outputs."""
+        old one: the map service starts a new backend segment (this waits for the map worker)."""
         count = int(self.frontend.stats().get("reinitialisations", 0))
         if count == self._reinitialisations:
             return
         self._reinitialisations = count
-        if self.backend is None:
-            return
-        self.backend.flush()
-        est = self.backend.estimate()
-        self._segment_poses.update(est.poses_wc)
-        self._segment_maps.append(est)
-        log.info("tracking lost: map segment %d closed (%d keyframes, %d points); new backend",
-                 len(self._segment_maps), len(est.poses_wc), est.points_w.shape[0])
-        self.backend.close()
-        self.backend = self._build_backend()
+        if self.cfg.backend.enabled:
+            self._apply_corrections(self.map.drain())  # corrections of the old segment, before it closes
+            self.map.call("new_segment")
 
     @staticmethod
     def _tracking_lost(fstats: dict[str, Any]) -> dict[str, Any]:
@@ -375,10 +362,9 @@ class Pipeline:
 
     def _close(self) -> None:
         self.viewer.close()
-        if self.backend is not None:
-            try:
-                self.backend.close()
-            except Exception:  # noqa: BLE001
-                log.exception("closing the backend")
+        try:
+            self.map.close()
+        except Exception:  # noqa: BLE001
+            log.exception("closing the map")
         logging.getLogger("dinovo_slam").removeHandler(self._log_handler)
         self._log_handler.close()

@@ -20,7 +20,7 @@ from dinovo_slam.types import FactorBatch, Frame, Intrinsics
 
 from .ba import bundle_adjust
 from .geometry_np import damped_linear_motion, inv_pose, project_patches
-from .lk import LKParams, PyramidCache, global_shift, track_points
+from .lk import LKFlowEstimator, LKParams, PyramidCache, global_shift, track_points
 from .patch_graph import PatchGraph
 from .projective import transform_and_project, unproject_patches
 from .selector import select_patches
@@ -560,22 +560,9 @@ class ClassicalFrontend(WindowOutputs):
         return g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
 
     # --- outputs: keyframe, window and per-frame poses come from WindowOutputs ---------------------------
-    def flow_estimator(self):
-        """The frontend's flow/weight measurement between two arbitrary images (proximity loop edges):
-        the same pyramidal LK, forward-backward and photometric weights as tracking."""
-        params = self.lk.params
-
-        def measure(src: np.ndarray, dst: np.ndarray, pts: np.ndarray, guess: np.ndarray):
-            cache = PyramidCache(params)
-            a = cv2.cvtColor(src, cv2.COLOR_RGB2GRAY) if src.ndim == 3 else src
-            b = cv2.cvtColor(dst, cv2.COLOR_RGB2GRAY) if dst.ndim == 3 else dst
-            cache.add(0, a)
-            cache.add(1, b)
-            res = track_points(cache, 0, 1, np.asarray(pts, float), np.asarray(guess, float),
-                               (b.shape[1], b.shape[0]))
-            return res.xy, np.repeat(res.weight[:, None], 2, axis=1)
-
-        return measure
+    def flow_estimator(self) -> LKFlowEstimator:
+        """The frontend's flow/weight measurement between two arbitrary images (proximity loop edges)."""
+        return LKFlowEstimator(self.lk.params)
 
     def stats(self) -> dict[str, float]:
         return {**{f"{k}_s": v for k, v in self.timings.items()}, "keyframes_live": len(self.graph.keyframes),

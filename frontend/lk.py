@@ -100,3 +100,22 @@ def global_shift(src: np.ndarray, dst: np.ndarray, scale: int = 4) -> np.ndarray
     window = cv2.createHanningWindow(size, cv2.CV_32F)
     (dx, dy), _ = cv2.phaseCorrelate(a, b, window)
     return np.array([dx * w / size[0], dy * h / size[1]])
+
+
+class LKFlowEstimator:
+    """The classical frontend's flow/weight measurement between two arbitrary images (proximity loop edges):
+    the same pyramidal LK, forward-backward and photometric weights as tracking. A plain object (not a
+    closure) so that it can be handed to the map worker process."""
+
+    def __init__(self, params: LKParams) -> None:
+        self.params = params
+
+    def __call__(self, src: np.ndarray, dst: np.ndarray, pts: np.ndarray,
+                 guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cache = PyramidCache(self.params)
+        a = cv2.cvtColor(src, cv2.COLOR_RGB2GRAY) if src.ndim == 3 else src
+        b = cv2.cvtColor(dst, cv2.COLOR_RGB2GRAY) if dst.ndim == 3 else dst
+        cache.add(0, a)
+        cache.add(1, b)
+        res = track_points(cache, 0, 1, np.asarray(pts, float), np.asarray(guess, float), (b.shape[1], b.shape[0]))
+        return res.xy, np.repeat(res.weight[:, None], 2, axis=1)

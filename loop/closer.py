@@ -1,24 +1,28 @@
 """The loop module the pipeline talks to: it sees frames and frozen batches, and after each backend update
 closes loops on the keyframes whose structure has reached the backend.
 
-Flow (all on the caller's thread, bounded per keyframe; see benchmarks/loop_closure.py):
+Flow (on the caller's thread: the pipeline runs it with the backend in the map worker process,
+dinovo_slam/map_process.py; costs in benchmarks/loop_closure.py):
 1. `observe_frame(frame)`: ORB + TF-IDF vector of every tracked frame (keyframe status is only known later)
    and, for proximity, the grey image.
 2. `observe_batch(batch)`: remembers where each patch was observed (frame, pixel): map depths for ORB
    keypoints come from these observations and the backend's points.
-3. `after_update(backend, frontend)`: keyframes whose own patches are now in the backend are processed in
-   order: retrieval -> temporal consistency -> verification -> plausibility -> Sim(3) pose graph ->
-   `backend.reseed` + a robust pose constraint in the backend + `frontend.apply_correction`; and every
+3. `after_update(backend, on_correction)`: keyframes whose own patches are now in the backend are processed
+   in order: retrieval -> temporal consistency -> verification -> plausibility -> Sim(3) pose graph ->
+   `backend.reseed` + a robust pose constraint in the backend + `on_correction(before, after, scales)`
+   (the backend's poses before and after, the depth scales: the caller moves the frontend window with
+   them; while `corrections_allowed` is False no classical loop is closed); and every
    `proximity_every` keyframes, proximity edges (loop/proximity.py) go into the backend as one batch.
    Loops whose constraint later disagrees with the map are removed from the backend by factor index.
 
-The backend and frontend are used through their public methods only (no import of either); the Sim(3)
+The backend is used through its public methods only (no import of it or of a frontend); the Sim(3)
 pose-graph solver is handed in by the pipeline.
 """
 from __future__ import annotations
 
 import logging
 import math
+import re
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -34,6 +38,10 @@ from .classical import ClassicalDetector
 from .vocabulary import Vocabulary, to_gray
 
 log = logging.getLogger("dinovo_slam.loop")
+
+# called after a correction with the backend's poses (T_wc per frame) before and after it, and the factor by
+# which it scaled the depths of the structure each frame hosts
+CorrectionHandler = Callable[[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, float]], None]
 
 LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a correction
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
@@ -87,6 +95,7 @@ class LoopCloser:
         self.rejected: list[dict[str, Any]] = []
         self.timings: dict[str, list[float]] = defaultdict(list)
         self._since_loop = 10**9
+        self.corrections_allowed = True  # False while the last correction has not reached the frontend
         self._since_proximity = 0
 
     @property
@@ -95,14 +104,18 @@ class LoopCloser:
 
     # --- inputs ---------------------------------------------------------------------------------------
     def observe_frame(self, frame: Frame) -> None:
+        if self.enabled:
+            self.observe_gray(frame.index, to_gray(frame.image))
+
+    def observe_gray(self, index: int, gray: np.ndarray) -> None:
+        """`observe_frame` for a frame already converted to grey (what the map worker process is sent)."""
         if not self.enabled:
             return
         t0 = time.perf_counter()
-        gray = to_gray(frame.image)
         if self.classical is not None:
-            self.classical.observe(frame.index, gray)
+            self.classical.observe(int(index), gray)
         if self.proximity is not None:
-            self.proximity.observe(frame.index, gray)
+            self.proximity.observe(int(index), gray)
         self.timings["observe"].append(time.perf_counter() - t0)
 
     def observe_batch(self, batch: FactorBatch) -> None:
@@ -139,7 +152,7 @@ class LoopCloser:
         return np.asarray(xy)[keep], P[keep, 2]
 
     # --- after each backend update ------------------------------------------------------------------
-    def after_update(self, backend, frontend) -> None:
+    def after_update(self, backend, on_correction: CorrectionHandler | None = None) -> None:
         if not self.enabled or backend is None:
             return
         if self._backend is not None and backend is not self._backend:
@@ -158,10 +171,10 @@ class LoopCloser:
         ready = sorted(f for f in self.frozen_hosts if f not in self._done and backend.has_frame(f))
         for fid in ready:
             t0 = time.perf_counter()
-            self._process_keyframe(backend, frontend, fid)
+            self._process_keyframe(backend, on_correction, fid)
             self.timings["keyframe"].append(time.perf_counter() - t0)
 
-    def _process_keyframe(self, backend, frontend, fid: int) -> None:
+    def _process_keyframe(self, backend, on_correction: CorrectionHandler | None, fid: int) -> None:
         self._done.add(fid)
         if self.processed:  # frames between the last keyframe and this one were dropped by the frontend
             last = self.processed[-1]
@@ -177,9 +190,9 @@ class LoopCloser:
             t0 = time.perf_counter()
             cands = self.classical.query(fid)
             self.timings["retrieval"].append(time.perf_counter() - t0)
-            if self._since_loop > self.cfg.loop_cooldown:
+            if self._since_loop > self.cfg.loop_cooldown and self.corrections_allowed:
                 for cand in cands:  # best first; the first verified and plausible one closes the loop
-                    if self._try_classical(backend, frontend, cand.match, fid, cand.score):
+                    if self._try_classical(backend, on_correction, cand.match, fid, cand.score):
                         break
         # a proximity round every `proximity_every` keyframes, and at once after a correction (the revisit
         # now reprojects with small flow)
@@ -194,7 +207,8 @@ class LoopCloser:
             self.proximity.run(backend, self.processed, self.hosted)
             self.timings["proximity"].append(time.perf_counter() - t0)
 
-    def _try_classical(self, backend, frontend, old: int, new: int, score: float) -> bool:
+    def _try_classical(self, backend, on_correction: CorrectionHandler | None, old: int, new: int,
+                       score: float) -> bool:
         t0 = time.perf_counter()
         v = self.classical.verify(old, new, lambda f: self.depth_samples(backend, f))
         self.timings["verification"].append(time.perf_counter() - t0)
@@ -210,7 +224,7 @@ class LoopCloser:
             self.rejected.append(dict(frame_i=old, frame_j=new, reason=why, inliers=c.inliers))
             return False
         t0 = time.perf_counter()
-        ok = self._correct(backend, frontend, c, score)
+        ok = self._correct(backend, on_correction, c, score)
         self.timings["correction"].append(time.perf_counter() - t0)
         if not ok:
             return False
@@ -249,7 +263,7 @@ class LoopCloser:
         return ""
 
     # --- correction ---------------------------------------------------------------------------------
-    def _correct(self, backend, frontend, c: LoopConstraint, score: float) -> bool:
+    def _correct(self, backend, on_correction: CorrectionHandler | None, c: LoopConstraint, score: float) -> bool:
         """Pose graph over every kept loop and the new one; re-seed the backend with its solution.
 
         Loops must agree with one another: after solving, a loop whose whitened residual exceeds
@@ -288,10 +302,8 @@ class LoopCloser:
         log.info("loop closed %d-%d (%s, %d inliers, score %.3f): frame %d moved %.2f, turned %.2f deg; "
                  "pose graph error %.1f -> %.1f", c.frame_i, c.frame_j, c.source, c.inliers, score, c.frame_j,
                  moved, turned, result.error_before, result.error_after)
-        window = frontend.window_poses_wc()
-        common = [f for f in window if backend.has_frame(f)]
-        if common:
-            frontend.apply_correction(backend.poses_wc(common))
+        if on_correction is not None:
+            on_correction(poses, backend.poses_wc(sorted(poses)), result.scales)
         self._check_loops(backend)
         return True
 
@@ -329,10 +341,19 @@ class LoopCloser:
         loops = self._archived + self.loops
         return [l.as_dict(metres_per_unit) for l in loops] + (self.proximity.summary() if self.proximity else [])
 
+    def _rejection_counts(self) -> dict[str, int]:
+        """Rejected candidates by reason (numbers stripped, so that alike reasons count together)."""
+        counts: dict[str, int] = defaultdict(int)
+        for r in self.rejected:
+            reason = str(r.get("reason", "?"))
+            counts[re.sub(r"\(.*?\)|[-+]?\d[\d.]*", "#", reason).split(" > ")[0].strip()] += 1
+        return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
     def stats(self) -> dict[str, Any]:
         out: dict[str, Any] = {"keyframes_processed": len(self.processed), "rejected": len(self.rejected),
                                "accepted": sum(not l.removed for l in self.loops),
-                               "removed": sum(l.removed for l in self.loops)}
+                               "removed": sum(l.removed for l in self.loops),
+                               "rejected_by": self._rejection_counts()}
         for k, v in self.timings.items():
             a = np.asarray(v)
             out[f"{k}_ms_mean"] = float(a.mean() * 1e3)

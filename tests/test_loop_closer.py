@@ -120,14 +120,6 @@ class FakeBackend:
         self.removed += list(ids)
 
 
-class FakeFrontend:
-    def window_poses_wc(self) -> dict[int, np.ndarray]:
-        return {}
-
-    def apply_correction(self, poses) -> None:
-        pass
-
-
 @pytest.fixture(scope="module")
 def run():
     vocab = train_vocabulary([image(k) for k in range(0, 120, 8)], words=64, seed=0)
@@ -136,12 +128,12 @@ def run():
     closer = LoopCloser(cfg, INTR, optimize_pose_graph)
     closer.classical.vocab = vocab
     closer.classical.clear_database()
-    backend, frontend = FakeBackend(), FakeFrontend()
+    backend = FakeBackend()
     for k in range(N):
         rgb = np.repeat(image(k)[:, :, None], 3, axis=2)
         closer.observe_frame(Frame(k, 0.1 * k, rgb, INTR))
         closer.observe_batch(backend.add_frame(k))
-        closer.after_update(backend, frontend)
+        closer.after_update(backend)
     return closer, backend
 
 
@@ -203,11 +195,11 @@ def test_conflicting_loops_keep_the_better_supported_one() -> None:
         rel = np.linalg.inv(gt_pose(0)) @ gt_pose(j)
         return LoopConstraint(0, j, rel[:3, :3], rel[:3, 3], scale, inliers, "classical")
 
-    assert closer._correct(backend, FakeFrontend(), loop(110, 1.0, 40), 0.5)
+    assert closer._correct(backend, None, loop(110, 1.0, 40), 0.5)
     # a weaker loop claiming a 25 % scale change at nearly the same place conflicts: rejected
-    assert not closer._correct(backend, FakeFrontend(), loop(112, 1.25, 35), 0.5)
+    assert not closer._correct(backend, None, loop(112, 1.25, 35), 0.5)
     assert len(closer.loops) == 1 and backend.removed == []
     # a stronger one that conflicts with the first replaces it (its factors leave the backend)
-    assert closer._correct(backend, FakeFrontend(), loop(114, 1.25, 90), 0.5)
+    assert closer._correct(backend, None, loop(114, 1.25, 90), 0.5)
     assert closer.loops[0].removed and backend.removed == closer.loops[0].factor_ids
     assert not closer.loops[1].removed

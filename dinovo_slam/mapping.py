@@ -1,0 +1,283 @@
+"""The map side of a run: the iSAM2 backend and the loop module, fed the frontend's frozen batches.
+
+`MapService` does the work. The pipeline holds it through a handle with one interface:
+- `InlineMap` runs it on the pipeline's thread (`backend.process=false`): a loop correction is applied to
+  the frontend right after the batch that produced it, and the frontend waits for every iSAM2 update;
+- `MapProcess` (dinovo_slam/map_process.py) runs it in a worker process (`backend.process=true`, the
+  default): the frontend never waits for it unless the worker falls more than `backend.process_lag_frames`
+  frames behind.
+
+A correction travels back as each backend frame's pose before and after it, so it can be applied to a frontend window that has moved on since it was computed, and
+batches the frontend made before it learned of a correction are moved the same way before they enter the
+corrected map.
+"""
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import logging
+import resource
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .config import Config
+from .errors import EstimateError
+from .types import Estimate, FactorBatch, FlowEstimator, Intrinsics
+
+log = logging.getLogger("dinovo_slam.mapping")
+
+
+@dataclass
+class Correction:
+    """What the loop module's corrections after one batch did to the backend's poses."""
+
+    batch_seq: int  # the batch (in submission order, from 0) after which it was computed
+    before_wc: dict[int, np.ndarray]  # frame id -> T_wc before the correction
+    after_wc: dict[int, np.ndarray]  # and after it
+    loops: int  # how many loop corrections it combines (usually 1)
+
+    def anchor(self, frame: int) -> int:
+        """The newest frame the correction knows at or before `frame` (the oldest, for an older frame)."""
+        if frame in self.after_wc:
+            return frame
+        keys = sorted(self.after_wc)
+        i = bisect.bisect_right(keys, frame)
+        return keys[i - 1] if i > 0 else keys[0]
+
+    def move(self, poses_wc: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Poses made before the correction (one consistent set: a window, a batch's guesses), in the
+        corrected map: a frame the correction knows takes its corrected pose; any other keeps its pose
+        relative to its anchor frame (`anchor`), as given in `poses_wc` when it is there (so the set's own
+        relative poses survive), else as the backend had it.
+
+        Depths are not rescaled by the Sim(3) scale (measured on a revisiting drive: rescaling the window's
+        depths and offsets with it raised the ATE from 0.54 m to 7.3 m; the window BA re-balances them)."""
+        out = {}
+        for f, T in poses_wc.items():
+            g = self.anchor(f)
+            if g == f:
+                out[f] = self.after_wc[f]
+            else:
+                ref = poses_wc[g] if g in poses_wc else self.before_wc[g]
+                out[f] = self.after_wc[g] @ np.linalg.inv(ref) @ T
+        return out
+
+
+def move_window(frontend: Any, correction: Correction) -> None:
+    """Move the frontend's live window into the corrected map."""
+    if not correction.after_wc:
+        return
+    window = frontend.window_poses_wc()
+    if window:
+        frontend.apply_correction(correction.move(window))
+
+
+def moved_batch(batch: FactorBatch, correction: Correction) -> FactorBatch:
+    """A batch made before the frontend applied `correction`, with its pose guesses moved into the
+    corrected map (its new patches are placed from their host's guess, so they move too)."""
+    if not correction.after_wc or not batch.pose_guesses_wc:
+        return batch
+    return dataclasses.replace(batch, pose_guesses_wc=correction.move(batch.pose_guesses_wc))
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class MapService:
+    """The backend (one per map segment: tracking loss starts a new one) and the loop module."""
+
+    def __init__(self, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> None:
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self.backend = self._build_backend()
+        self.loop = self._build_loop(flow)
+        self.corrections: list[Correction] = []
+        self.segment_poses: dict[int, np.ndarray] = {}  # final poses of segments before a tracking loss
+        self.segment_maps: list[Estimate] = []
+        self._batches = 0
+        self._before: dict[int, np.ndarray] | None = None
+        self._after: dict[int, np.ndarray] | None = None
+        self._loops_in_batch = 0
+
+    # --- construction ---------------------------------------------------------------------------------
+    def _build_backend(self):
+        if not self.cfg.backend.enabled:
+            return None
+        from .backend import IsamBackend
+
+        return IsamBackend(self.cfg.backend, self.intrinsics)
+
+    def _build_loop(self, flow: FlowEstimator | None):
+        from .loop import build_loop_closer
+
+        cfg = self.cfg
+        solver = None
+        if cfg.loop.classical and cfg.backend.enabled:
+            from .backend.pose_graph import optimize_pose_graph as solver
+        loop_cfg = cfg.loop if cfg.backend.enabled else cfg.loop.model_copy(
+            update={"classical": False, "proximity": False})  # loops act on the backend's map
+        return build_loop_closer(loop_cfg, self.intrinsics, cfg.runtime.seed, solver, flow)
+
+    @property
+    def loop_enabled(self) -> bool:
+        return self.loop.enabled
+
+    # --- inputs ---------------------------------------------------------------------------------------
+    def observe_frame(self, index: int, gray: np.ndarray) -> None:
+        self.loop.observe_gray(index, gray)
+
+    def add_batch(self, batch: FactorBatch, frame: int | None, applied: int) -> Correction | None:
+        """Insert a batch, then let the loop module close loops on it.
+
+        `frame`: the frame being tracked when the batch was made (None: the end), for error messages.
+        `applied`: how many of this service's corrections the frontend had applied when it made the batch;
+        the later ones are not in its pose guesses yet and are applied to them here.
+        Returns the correction the loop module made after this batch, if any.
+        """
+        seq = self._batches
+        self._batches += 1
+        if self.backend is None or batch.num_edges == 0:
+            return None
+        for c in self.corrections[applied:]:
+            batch = moved_batch(batch, c)
+        self.backend.add(batch)
+        self._check_finite(batch, frame)
+        self.loop.observe_batch(batch)
+        self._before = self._after = None
+        self._loops_in_batch = 0
+        # a classical loop is only closed on a map the frontend has caught up with: corrections computed
+        # while earlier ones are still on their way to the frontend would stack on stale data
+        self.loop.corrections_allowed = applied >= len(self.corrections)
+        self.loop.after_update(self.backend, self._on_correction)
+        if self._before is None or self._after is None:
+            return None
+        before = {f: T for f, T in self._before.items() if f in self._after}
+        correction = Correction(seq, before, {f: self._after[f] for f in before}, self._loops_in_batch)
+        self.corrections.append(correction)
+        return correction
+
+    def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
+                       scales: Mapping[int, float]) -> None:
+        if self._before is None:  # several corrections after one batch: from before the first to after the last
+            self._before = before
+        self._after = after
+        self._loops_in_batch += 1
+
+    def _check_finite(self, batch: FactorBatch, frame: int | None) -> None:
+        """The backend's poses of the frames a batch touched must stay finite (checked after each add)."""
+        if self.cfg.backend.asynchronous:  # reading back would wait for the worker thread: checked at the end
+            return
+        frames = sorted(set(batch.pose_guesses_wc) & set(self.backend.frame_ids()))
+        for f, T in self.backend.poses_wc(frames).items():
+            if not np.isfinite(T).all():
+                where = "the end" if frame is None else f"frame {frame}"
+                raise EstimateError(f"{where}: the backend's pose of keyframe {f} is not finite")
+
+    def new_segment(self) -> None:
+        """After a tracking loss the new map shares no observation with the old one: it gets a backend of
+        its own (own gauge and scale priors); the finished segment's estimate is kept for the outputs."""
+        if self.backend is None:
+            return
+        self.backend.flush()
+        est = self.backend.estimate()
+        self.segment_poses.update(est.poses_wc)
+        self.segment_maps.append(est)
+        log.info("tracking lost: map segment %d closed (%d keyframes, %d points); new backend",
+                 len(self.segment_maps), len(est.poses_wc), est.points_w.shape[0])
+        self.backend.close()
+        self.backend = self._build_backend()
+
+    # --- outputs --------------------------------------------------------------------------------------
+    def keyframe_poses(self) -> dict[int, np.ndarray] | None:
+        """The backend's final keyframe poses, every segment (None without a backend)."""
+        if self.backend is None:
+            return None
+        self.backend.flush()
+        current = {f: self.backend.pose_wc(f) for f in self.backend.frame_ids()}
+        return {**self.segment_poses, **current}
+
+    def estimate(self) -> Estimate | None:
+        """The current segment's estimate (the live viewer's map)."""
+        return None if self.backend is None else self.backend.estimate()
+
+    def full_estimate(self) -> Estimate | None:
+        """Every segment's final estimate in one (for map.ply / map.npz)."""
+        if self.backend is None:
+            return None
+        from .map_io import merge_estimates
+
+        return merge_estimates([*self.segment_maps, self.backend.estimate()])
+
+    def backend_stats(self) -> dict[str, Any] | None:
+        return None if self.backend is None else self.backend.stats()
+
+    def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]:
+        return self.loop.summary(metres_per_unit)
+
+    def loop_stats(self) -> dict[str, Any]:
+        return self.loop.stats()
+
+    def peak_rss_mb(self) -> float:
+        return peak_rss_mb()
+
+    def close(self) -> None:
+        if self.backend is not None:
+            self.backend.close()
+
+
+class InlineMap:
+    """The map service on the pipeline's thread (`backend.process=false`)."""
+
+    mode = "inline"
+
+    def __init__(self, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> None:
+        self.service = MapService(cfg, intrinsics, flow)
+        self.loop_enabled = self.service.loop_enabled
+        self._due: list[Correction] = []
+        self.applied = 0
+
+    @property
+    def backend(self):
+        return self.service.backend
+
+    def observe_frame(self, index: int, gray: np.ndarray) -> None:
+        self.service.observe_frame(index, gray)
+
+    def submit(self, batch: FactorBatch, frame: int | None, count: int) -> None:
+        c = self.service.add_batch(batch, frame, self.applied)
+        if c is not None:
+            self._due.append(c)
+
+    def due(self, count: int) -> list[Correction]:
+        """Corrections the frontend must apply now (inline: every one made so far)."""
+        out, self._due = self._due, []
+        self.applied += len(out)
+        return out
+
+    def drain(self) -> list[Correction]:
+        return self.due(0)
+
+    def call(self, name: str, *args: Any) -> Any:
+        return getattr(self.service, name)(*args)
+
+    def estimate(self) -> Estimate | None:
+        return self.service.estimate()
+
+    def stats(self) -> dict[str, Any]:
+        return {"mode": self.mode, "corrections_applied": self.applied}
+
+    def close(self) -> None:
+        self.service.close()
+
+
+def open_map(cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None):
+    """The pipeline's map: in a worker process (`backend.process`, the default) or on its own thread."""
+    if cfg.backend.enabled and cfg.backend.process:
+        from .map_process import MapProcess
+
+        return MapProcess(cfg, intrinsics, flow)
+    return InlineMap(cfg, intrinsics, flow)

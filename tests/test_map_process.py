@@ -1,0 +1,130 @@
+"""The map worker process (backend + loop module off the frontend's thread, dinovo_slam/map_process.py).
+
+Known answers: the same run inline and in the worker gives the same trajectory (the frontend never sees the
+backend without loop closure); a loop correction reaches the frontend exactly `process_lag_frames` frames
+after the batch that produced it; the worker's log records reach the run's log.txt; a worker that cannot
+start or dies is reported, and the run still writes the frontend's trajectory.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dinovo_slam.config import load_config
+from dinovo_slam.map_process import MapProcess, MapWorkerError
+from dinovo_slam.pipeline import Pipeline
+from dinovo_slam.trajectory import read_trajectory
+
+REVISIT = 70  # frames of the loop's start driven again after its end (the drive ends where it began)
+SAME_PLACE_M = 15.0
+
+
+def run(data: Path, out: Path, preset: str, *sets: str):
+    cfg = load_config(preset, ["output.save_plot=false", "runtime.threads=1", *sets])
+    return Pipeline(cfg, data, out, show_progress=False).run()
+
+
+@pytest.fixture(scope="module")
+def drive_and_revisit(drive150: Path, tmp_path_factory) -> Path:
+    """The 150-frame loop followed by its first REVISIT frames again: a continuous drive (frame 149 is
+    next to frame 0) that revisits the start early enough for a correction to reach the frontend."""
+    root = tmp_path_factory.mktemp("revisit")
+    seq = root / "sequences" / "00"
+    (seq / "image_2").mkdir(parents=True)
+    src = sorted((drive150 / "image_2").glob("*.png"))
+    order = list(range(len(src))) + list(range(REVISIT))
+    for k, i in enumerate(order):
+        (seq / "image_2" / f"{k:06d}.png").symlink_to(src[i])
+    shutil.copy(drive150 / "calib.txt", seq / "calib.txt")
+    (seq / "times.txt").write_text("".join(f"{0.1 * k:.6f}\n" for k in range(len(order))))
+    gt = np.loadtxt(drive150.parents[1] / "poses" / "00.txt").reshape(-1, 12)
+    (root / "poses").mkdir()
+    np.savetxt(root / "poses" / "00.txt", gt[order])
+    return seq
+
+
+def test_inline_and_worker_process_give_the_same_trajectory(drive150: Path, tmp_path: Path) -> None:
+    inline = run(drive150, tmp_path / "inline", "default", "backend.process=false")
+    worker = run(drive150, tmp_path / "worker", "default", "backend.process=true")
+    assert worker.metrics["map_worker"]["mode"] == "process"
+    assert inline.metrics["map_worker"]["mode"] == "inline"
+    a = read_trajectory(inline.run_dir / "trajectory_tum.txt")
+    b = read_trajectory(worker.run_dir / "trajectory_tum.txt")
+    assert len(a) == len(b) == 150
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-9)  # the backend's keyframe poses, both ways
+    assert worker.metrics["ate_rmse_m"] == pytest.approx(inline.metrics["ate_rmse_m"], abs=1e-9)
+    assert worker.metrics["map_worker"]["peak_rss_mb"] > 0
+
+
+@pytest.mark.slow
+def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_revisit: Path, tmp_path: Path) -> None:
+    lag = 20
+    res = run(drive_and_revisit, tmp_path / "loop", "kitti_loop", f"backend.process_lag_frames={lag}")
+    m = res.metrics
+    gt = np.loadtxt(drive_and_revisit.parents[1] / "poses" / "00.txt").reshape(-1, 3, 4)
+    classical = [l for l in m["loop_closures"] if l["source"] == "classical" and not l["removed"]]
+    assert classical, m["loop_stats"]
+    for l in m["loop_closures"]:  # true revisits only
+        assert np.linalg.norm(gt[l["frame_i"]][:, 3] - gt[l["frame_j"]][:, 3]) < SAME_PLACE_M, l
+    applied = [c for c in m["map_worker"]["corrections"] if c["applied_at"] is not None]
+    assert applied, m["map_worker"]  # at least one correction reached the frontend before the end
+    for c in applied:
+        assert c["applied_at"] == c["submitted_at"] + lag, c  # exactly: the run does not depend on timing
+    assert m["map_worker"]["corrections_applied"] == len(m["map_worker"]["corrections"])
+    assert "loop closed" in (res.run_dir / "log.txt").read_text()  # the worker's log reaches log.txt
+    assert m["status"] == "ok" and m["ate_percent_of_path"] < 1.0  # measured 0.54 % (inline: 0.34 %)
+
+
+def test_a_worker_that_cannot_start_is_reported_before_the_run_folder(drive150: Path, tmp_path: Path) -> None:
+    cfg = load_config("kitti_loop", ["loop.vocabulary=" + str(tmp_path / "missing.npz")])
+    with pytest.raises(Exception, match="missing.npz"):
+        Pipeline(cfg, drive150, tmp_path / "out", show_progress=False).run()
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_a_dead_worker_is_reported_not_waited_for() -> None:
+    from dinovo_slam.types import Intrinsics
+
+    cfg = load_config("default", [])
+    m = MapProcess(cfg, Intrinsics(500.0, 500.0, 320.0, 96.0))
+    try:
+        m._proc.kill()
+        m._proc.join(timeout=10)
+        with pytest.raises(MapWorkerError, match="died"):
+            m.call("keyframe_poses")
+    finally:
+        m.close()
+
+
+def _pose(x: float, yaw_deg: float = 0.0) -> np.ndarray:
+    a = np.radians(yaw_deg)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[0, 3] = x
+    return T
+
+
+def test_a_correction_moves_known_frames_to_their_corrected_pose_and_others_with_their_anchor() -> None:
+    from dinovo_slam.mapping import Correction, moved_batch
+    from dinovo_slam.types import FactorBatch
+
+    before = {0: _pose(0.0), 5: _pose(5.0)}
+    after = {0: _pose(0.0), 5: _pose(4.0, 10.0)}  # the loop pulled frame 5 back 1 m and turned it
+    c = Correction(0, before, after, 1)
+    window = {5: _pose(5.2), 7: _pose(7.2)}  # the frontend's own estimate differs from the backend's
+    moved = c.move(window)
+    np.testing.assert_allclose(moved[5], after[5])
+    # frame 7 keeps its pose relative to frame 5 as the window had it
+    np.testing.assert_allclose(np.linalg.inv(moved[5]) @ moved[7], np.linalg.inv(window[5]) @ window[7], atol=1e-12)
+    alone = c.move({7: _pose(7.2)})  # without frame 5 in the set: relative to the backend's frame 5
+    np.testing.assert_allclose(np.linalg.inv(after[5]) @ alone[7], np.linalg.inv(before[5]) @ _pose(7.2), atol=1e-12)
+    batch = dataclasses.replace(FactorBatch.empty(), pose_guesses_wc={5: _pose(5.1), 9: _pose(9.0)})
+    guesses = moved_batch(batch, c).pose_guesses_wc
+    np.testing.assert_allclose(guesses[5], after[5])
+    np.testing.assert_allclose(np.linalg.inv(guesses[5]) @ guesses[9], np.linalg.inv(_pose(5.1)) @ _pose(9.0),
+                               atol=1e-12)
