@@ -7,6 +7,7 @@ reused.
     .venv/bin/python benchmarks/loop_closure.py                       # driving_loop 600: kitti vs kitti_loop, aliasing
     .venv/bin/python benchmarks/loop_closure.py --frames 200 --skip-aliasing
     .venv/bin/python benchmarks/loop_closure.py --data runs/demo/worlds/driving_loop-600-s0/sequences/00
+    .venv/bin/python benchmarks/loop_closure.py --stall --skip-ablations   # + map inline vs worker process
 
 Prints one line per run and writes benchmarks/results/loop.json. The pass marks of issue 5: ATE(kitti_loop)
 <= ATE(kitti) / 3 and <= 0.5 % of the path on driving_loop; no accepted loop on `aliasing` farther apart
@@ -61,12 +62,47 @@ def run(name: str, seq: Path, preset: str, out: Path, overrides: list[str]) -> d
            "ate_percent_of_path": m.get("ate_percent_of_path"), "fps": m.get("fps"), "wall_s_process": wall,
            "peak_rss_mb": m.get("peak_rss_mb"), "loop_closures": m.get("loop_closures", []),
            "loop_stats": m.get("loop_stats", {}), "overrides": overrides, "run_dir": str((out / "latest").resolve()),
-           "reused": wall is None}
-    print(f"{name:28s} {preset:11s} ATE {row['ate_rmse_m']:.3f} m ({row['ate_percent_of_path']:.3f} % of "
+           "reused": wall is None, "map_worker": m.get("map_worker", {}),
+           "frontend_waited_for_map_s": frontend_wait(m)}
+    print(f"{name:28s} {preset:11s} frontend waited {row['frontend_waited_for_map_s'] or 0:.1f} s  ATE {row['ate_rmse_m']:.3f} m ({row['ate_percent_of_path']:.3f} % of "
           f"{row['path_length_m']:.1f} m)  fps {row['fps']:.2f}  loops "
           f"{sum(1 for l in row['loop_closures'] if l['source'] == 'classical' and not l.get('removed'))} classical, "
           f"{sum(1 for l in row['loop_closures'] if l['source'] == 'proximity')} proximity", flush=True)
     return row
+
+
+def frontend_wait(m: dict) -> float | None:
+    """Seconds the frontend's thread spent on (or waiting for) the map while frames were coming: with the
+    worker process, its measured waits; inline, the backend's updates and the loop module's work, which all
+    ran on that thread."""
+    mw = m.get("map_worker", {})
+    if mw.get("mode") == "process":
+        return mw.get("wait_s_total")
+    ls, bs = m.get("loop_stats", {}), m.get("backend_stats", {})
+    total = bs.get("update_s_total", 0.0)  # batch updates; the re-seed is inside the loop module's keyframe time
+    for k in ("keyframe", "observe"):
+        total += ls.get(f"{k}_ms_mean", 0.0) * ls.get(f"{k}_calls", 0) / 1e3
+    return total
+
+
+def revisit(seq: Path, extra: int, work: Path) -> Path:
+    """The loop followed by its first `extra` frames again (the drive ends where it began): a revisit
+    early enough for a loop correction to reach the frontend before the end."""
+    root = work / f"{seq.parents[1].name}-revisit{extra}"
+    out = root / "sequences" / "00"
+    if not (out / "times.txt").is_file():
+        (out / "image_2").mkdir(parents=True, exist_ok=True)
+        src = sorted((seq / "image_2").glob("*.png"))
+        order = list(range(len(src))) + list(range(extra))
+        for k, i in enumerate(order):
+            dst = out / "image_2" / f"{k:06d}.png"
+            if not dst.exists():
+                dst.symlink_to(src[i].resolve())
+        (out / "calib.txt").write_text((seq / "calib.txt").read_text())
+        (out / "times.txt").write_text("".join(f"{0.1 * k:.6f}\n" for k in range(len(order))))
+        (root / "poses").mkdir(exist_ok=True)
+        np.savetxt(root / "poses" / "00.txt", gt_poses(seq).reshape(-1, 12)[order])
+    return out
 
 
 def check_pairs(row: dict, gt: np.ndarray) -> list[dict]:
@@ -88,12 +124,23 @@ def main() -> None:
     ap.add_argument("--skip-ablations", action="store_true", help="no 'classical only' / 'proximity only' runs")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--reuse", action="store_true", help="reuse finished runs found under --work")
+    ap.add_argument("--stall", action="store_true", help="also: the map inline vs in the worker process, on the "
+                                                           "loop and on the loop plus a revisit (--revisit frames)")
+    ap.add_argument("--revisit", type=int, default=100)
     args = ap.parse_args()
     global REUSE
     REUSE = args.reuse
 
     seq = args.data or render("driving_loop", args.frames, args.seed, args.work / "worlds")
     rows = [run("driving_loop", seq, p, args.work / f"loop-{p}", args.overrides) for p in ("kitti", "kitti_loop")]
+    if args.stall:  # the same loop with the map on the frontend's thread; and a revisit with a mid-run correction
+        rows.append(run("driving_loop inline map", seq, "kitti_loop", args.work / "loop-inline",
+                        args.overrides + ["backend.process=false"]))
+        rseq = revisit(seq, args.revisit, args.work / "worlds")
+        for mode in ("true", "false"):
+            rows.append(run(f"revisit{args.revisit} process={mode}", rseq, "kitti_loop",
+                            args.work / f"revisit-process-{mode}", args.overrides + [f"backend.process={mode}"]))
+            rows[-1]["loop_closures"] = check_pairs(rows[-1], gt_poses(rseq)) if "loop_closures" in rows[-1] else []
     for p in () if args.skip_ablations else ("classical", "proximity"):  # each detector alone
         other = "proximity" if p == "classical" else "classical"
         rows.append(run(f"driving_loop {p} only", seq, "kitti_loop", args.work / f"loop-{p}-only",
@@ -108,7 +155,7 @@ def main() -> None:
                    "pass_half_percent": ours["ate_percent_of_path"] <= 0.5}
         print(json.dumps(summary))
     for r in rows:
-        if "loop_closures" in r:
+        if "loop_closures" in r and not r["name"].startswith("revisit"):
             r["loop_closures"] = check_pairs(r, gt_poses(seq))
     if not args.skip_aliasing:
         aseq = render("aliasing", args.frames, args.seed, args.work / "worlds")
@@ -121,7 +168,10 @@ def main() -> None:
         rows.append(row)
     result = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
               "note": "loop_stats: *_ms_mean/max per call; keyframe_ms = the loop module's whole cost per "
-                      "keyframe on the pipeline's thread (retrieval, verification, correction, proximity)",
+                      "keyframe (retrieval, verification, correction, proximity), in the map worker process "
+                      "unless backend.process=false; frontend_waited_for_map_s: the time the frontend's thread "
+                      "spent on or waiting for the map while frames came in (the worker's measured waits, or "
+                      "inline: backend updates + loop module)",
               "summary": summary, "runs": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))

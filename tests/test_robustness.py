@@ -181,9 +181,9 @@ def test_inf_from_the_backend_is_caught_naming_the_frame(drive, tmp_path, monkey
             out[f][0, 3] = np.inf
         return out
 
-    monkeypatch.setattr(IsamBackend, "poses_wc", poisoned)
+    monkeypatch.setattr(IsamBackend, "poses_wc", poisoned)  # patched in this process: the map runs inline
     with pytest.raises(RuntimeError, match=r"EstimateError: frame \d+: the backend's pose of keyframe \d+"):
-        run(drive, tmp_path / "out", "data.end=40")
+        run(drive, tmp_path / "out", "data.end=40", "backend.process=false")
 
 
 def run_folder_of(out: Path) -> Path:
