@@ -89,10 +89,11 @@ class BackendConfig(Section):
         True, description="run the backend and the loop module in a worker process: the frontend never waits "
                           "for an iSAM2 update or a loop correction (see process_lag_frames)")
     process_lag_frames: int = Field(
-        30, ge=1, description="with process: what the map worker computed from the batch of frame t (a loop "
+        30, ge=0, description="with process: what the map worker computed from the batch of frame t (a loop "
                               "correction) reaches the frontend at frame t + N, which keeps runs "
                               "deterministic; the frontend waits only if the worker is more than N frames "
-                              "behind (measured: map_worker.wait_s in metrics.json)")
+                              "behind (measured: map_worker.wait_s_total in metrics.json). 0: never wait, "
+                              "apply corrections when they arrive (live cameras; not deterministic)")
     feedback: bool = Field(False, description="move the frontend window to the backend estimate on large "
                                              "corrections (for loop closure; off: it raised the 600-frame "
                                              "loop ATE from 1.41 m to 3.29 m)")

@@ -12,7 +12,9 @@ Protocol (two multiprocessing queues, messages handled strictly in order by the 
 Determinism: the correction computed after the batch submitted at frame t is applied to the frontend at
 frame t + `backend.process_lag_frames` (`due`), never earlier or later, so a run's result does not depend on
 how fast the worker was. The frontend waits only if the worker has not acknowledged that batch by then; the
-waits are measured (`stats()["wait_s_total"]`).
+waits are measured (`stats()["wait_s_total"]`). With `process_lag_frames=0` the frontend never waits (for a
+live camera, where waiting means dropped frames): a correction is applied when it arrives, so the result
+depends on timing, and a worker slower than the frames falls further and further behind.
 """
 from __future__ import annotations
 
@@ -217,6 +219,10 @@ class MapProcess:
         `lag` frames ago or earlier (waiting for the worker if it has not got that far)."""
         out: list[Correction] = []
         self._pump_available()
+        if self.lag == 0:  # never wait: whatever the worker has finished, in order
+            while self._queued and self._queued[0][0] in self._acks:
+                out += self._take(count)
+            return out
         while self._queued and self._queued[0][1] <= count - self.lag:
             seq = self._queued[0][0]
             if seq not in self._acks:

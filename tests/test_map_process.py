@@ -61,6 +61,13 @@ def test_inline_and_worker_process_give_the_same_trajectory(drive150: Path, tmp_
     assert worker.metrics["map_worker"]["peak_rss_mb"] > 0
 
 
+def test_lag_zero_never_waits_for_the_worker(drive150: Path, tmp_path: Path) -> None:
+    res = run(drive150, tmp_path / "live", "default", "backend.process_lag_frames=0", "data.end=60")
+    mw = res.metrics["map_worker"]
+    assert mw["lag_frames"] == 0 and mw["waits"] == 0 and mw["wait_s_total"] == 0.0, mw
+    assert res.metrics["status"] == "ok" and res.metrics["ate_percent_of_path"] < 1.0
+
+
 @pytest.mark.slow
 def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_revisit: Path, tmp_path: Path) -> None:
     lag = 20
