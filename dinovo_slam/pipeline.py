@@ -250,10 +250,7 @@ class Pipeline:
             metrics["frontend_stats"] = fstats
             metrics["tracking_lost"] = self._tracking_lost(fstats)
             if self.cfg.backend.enabled:
-                metrics["backend_stats"] = self.map.call("backend_stats")
-                metrics["map_worker"] = self.map.stats()
-                if self.map.mode == "process":
-                    metrics["map_worker"]["peak_rss_mb"] = self.map.call("peak_rss_mb")
+                self._map_stats(metrics)
             if not metrics["initialized"]:
                 log.warning("the frontend could not initialise (too little motion or texture): "
                             "every frame keeps the first pose")
@@ -269,6 +266,17 @@ class Pipeline:
             metrics["output_error"] = f"{type(exc).__name__}: {exc}"
         write_json(self.run_dir / "metrics.json", metrics)
         return RunResult(self.run_dir, metrics, traj, self.status, self.error)
+
+    def _map_stats(self, metrics: dict[str, Any]) -> None:
+        """The map's statistics; a map worker that died costs these, not the trajectory written after them."""
+        metrics["map_worker"] = self.map.stats()
+        try:
+            metrics["backend_stats"] = self.map.call("backend_stats")
+            if self.map.mode == "process":
+                metrics["map_worker"]["peak_rss_mb"] = self.map.call("peak_rss_mb")
+        except Exception as exc:  # noqa: BLE001
+            log.error("map statistics unavailable: %s", exc)
+            metrics["map_error"] = f"{type(exc).__name__}: {exc}"
 
     def _evaluate(self, traj: Trajectory) -> dict[str, Any]:
         ids = [i for i in sorted(self.timestamps) if i in self.gt]

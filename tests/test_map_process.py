@@ -135,3 +135,26 @@ def test_a_correction_moves_known_frames_to_their_corrected_pose_and_others_with
     np.testing.assert_allclose(guesses[5], after[5])
     np.testing.assert_allclose(np.linalg.inv(guesses[5]) @ guesses[9], np.linalg.inv(_pose(5.1)) @ _pose(9.0),
                                atol=1e-12)
+
+
+def test_a_worker_dying_mid_run_fails_the_run_but_keeps_the_frontend_trajectory(drive150: Path, tmp_path: Path,
+                                                                                monkeypatch) -> None:
+    real = MapProcess.submit
+    calls = []
+
+    def submit_then_die(self, batch, frame, count):
+        real(self, batch, frame, count)
+        calls.append(frame)
+        if len(calls) == 5:
+            self._proc.kill()
+
+    monkeypatch.setattr(MapProcess, "submit", submit_then_die)
+    cfg = load_config("default", ["output.save_plot=false", "runtime.threads=1", "data.end=60"])
+    with pytest.raises(RuntimeError, match="map worker process died"):
+        Pipeline(cfg, drive150, tmp_path / "out", show_progress=False).run()
+    run_dir = (tmp_path / "out" / "latest").resolve()
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert m["status"] == "failed" and "MapWorkerError" in m["error"]
+    traj = read_trajectory(run_dir / "trajectory_tum.txt")
+    assert len(traj) == m["frames"] > calls[4]  # every frame tracked so far, from the frontend's own poses
+    assert "map_error" in m
