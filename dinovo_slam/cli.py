@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -191,7 +192,8 @@ def train(
     _setup_logging(False)
     cfg = load_config(config, list(set_ or []))
     result = run_training(cfg, out, resume, max_steps=steps)
-    typer.echo(f"trained to step {result.steps} in {result.wall_s:.0f} s; weights: {result.out_dir / 'weights.pt'}")
+    if int(os.environ.get("RANK", 0)) == 0:  # under torchrun, one line for the run, not one per process
+        typer.echo(f"trained to step {result.steps} in {result.wall_s:.0f} s; weights: {result.out_dir / 'weights.pt'}")
 
 
 def _terminate_like_interrupt(signum, frame) -> None:

@@ -176,6 +176,8 @@ def run_training(cfg: Config, out: Path | None = None, resume: Path | None = Non
             logger.close()
         if dist.is_main and state.step > 0:
             write_weights(net, out_dir / "weights.pt", state.step, time.perf_counter() - t0, cfg)
+        if dist.world_size > 1:
+            tdist.destroy_process_group()  # torchrun's processes leave cleanly (no leaked gloo/nccl groups)
     final = state.history[-1] if state.history else {}
     return TrainResult(out_dir, state.step, time.perf_counter() - t0, final)
 
