@@ -86,23 +86,10 @@ def frontend_wait(m: dict) -> float | None:
 
 
 def revisit(seq: Path, extra: int, work: Path) -> Path:
-    """The loop followed by its first `extra` frames again (the drive ends where it began): a revisit
-    early enough for a loop correction to reach the frontend before the end."""
-    root = work / f"{seq.parents[1].name}-revisit{extra}"
-    out = root / "sequences" / "00"
-    if not (out / "times.txt").is_file():
-        (out / "image_2").mkdir(parents=True, exist_ok=True)
-        src = sorted((seq / "image_2").glob("*.png"))
-        order = list(range(len(src))) + list(range(extra))
-        for k, i in enumerate(order):
-            dst = out / "image_2" / f"{k:06d}.png"
-            if not dst.exists():
-                dst.symlink_to(src[i].resolve())
-        (out / "calib.txt").write_text((seq / "calib.txt").read_text())
-        (out / "times.txt").write_text("".join(f"{0.1 * k:.6f}\n" for k in range(len(order))))
-        (root / "poses").mkdir(exist_ok=True)
-        np.savetxt(root / "poses" / "00.txt", gt_poses(seq).reshape(-1, 12)[order])
-    return out
+    """The loop followed by its first `extra` frames again (a loop correction before the end)."""
+    from dinovo_slam.synth.revisit import revisit_sequence
+
+    return revisit_sequence(seq, extra, work / f"{seq.parents[1].name}-revisit{extra}")
 
 
 def check_pairs(row: dict, gt: np.ndarray) -> list[dict]:

@@ -126,11 +126,14 @@ def _serve(inbox, outbox, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimat
             except Exception as exc:  # noqa: BLE001
                 outbox.put(("reply", rid, None, _sendable(exc)))
         elif kind == "stop":
+            error = None
             try:
                 service.close()
-                outbox.put(("reply", msg[1], None, None))
-            finally:
-                return
+            except Exception as exc:  # noqa: BLE001 - reported; the worker exits either way
+                log.exception("map worker: closing the map failed")
+                error = _sendable(exc)
+            outbox.put(("reply", msg[1], None, error))
+            return
 
 
 class MapProcess:
@@ -205,8 +208,8 @@ class MapProcess:
 
     # --- the handle's interface -----------------------------------------------------------------------
     def observe_frame(self, index: int, gray: np.ndarray) -> None:
-        if self.loop_enabled:
-            self._inbox.put(("frame", int(index), gray))
+        """A grey frame for the loop module (the pipeline sends them only when it is on)."""
+        self._inbox.put(("frame", int(index), gray))
 
     def submit(self, batch: FactorBatch, frame: int | None, count: int) -> None:
         """Queue a batch; `count` is the number of frames tracked so far (the clock of the lag)."""

@@ -39,25 +39,26 @@ class Correction:
     after_wc: dict[int, np.ndarray]  # and after it
     loops: int  # how many loop corrections it combines (usually 1)
 
-    def anchor(self, frame: int) -> int:
-        """The newest frame the correction knows at or before `frame` (the oldest, for an older frame)."""
+    def _anchor(self, frame: int, keys: list[int]) -> int:
+        """The newest frame the correction knows (`keys`, sorted) at or before `frame` (the oldest, for an
+        older frame)."""
         if frame in self.after_wc:
             return frame
-        keys = sorted(self.after_wc)
         i = bisect.bisect_right(keys, frame)
         return keys[i - 1] if i > 0 else keys[0]
 
     def move(self, poses_wc: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Poses made before the correction (one consistent set: a window, a batch's guesses), in the
         corrected map: a frame the correction knows takes its corrected pose; any other keeps its pose
-        relative to its anchor frame (`anchor`), as given in `poses_wc` when it is there (so the set's own
+        relative to its anchor frame (`_anchor`), as given in `poses_wc` when it is there (so the set's own
         relative poses survive), else as the backend had it.
 
         Depths are not rescaled by the Sim(3) scale (measured on a revisiting drive: rescaling the window's
         depths and offsets with it raised the ATE from 0.54 m to 7.3 m; the window BA re-balances them)."""
+        keys = sorted(self.after_wc)
         out = {}
         for f, T in poses_wc.items():
-            g = self.anchor(f)
+            g = self._anchor(f, keys)
             if g == f:
                 out[f] = self.after_wc[f]
             else:
@@ -84,6 +85,7 @@ def moved_batch(batch: FactorBatch, correction: Correction) -> FactorBatch:
 
 
 def peak_rss_mb() -> float:
+    """This process's peak resident memory (MiB): the pipeline's and, in the worker, the map's."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -160,8 +162,7 @@ class MapService:
         self.corrections.append(correction)
         return correction
 
-    def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray],
-                       scales: Mapping[int, float]) -> None:
+    def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> None:
         if self._before is None:  # several corrections after one batch: from before the first to after the last
             self._before = before
         self._after = after

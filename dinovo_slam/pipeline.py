@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import os
 import random
-import resource
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from .config import Config, save_config
 from .errors import TrajectoryError
+from .mapping import peak_rss_mb
 from .data import open_sequence
 from .progress import track
 from .run_folder import attach_log_file, create_run_folder, write_json
@@ -63,10 +63,6 @@ def frontend_threads(cfg: Config) -> int:
         return cfg.runtime.threads
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, cores - 1)
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 @dataclass

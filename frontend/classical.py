@@ -529,27 +529,14 @@ class ClassicalFrontend(WindowOutputs):
         return float(np.linalg.norm(uv[ok] - g.p_xy[sel][ok], axis=1).mean()) if ok.any() else float("inf")
 
     def _keyframe_removal(self) -> None:
-        g = self.graph
-        kf = g.keyframes
-        k = len(kf) - self.cfg.keyframe_index
-        if k < 1 or k + 1 >= len(kf):
-            return
-        a, b, c = kf[k - 1], kf[k], kf[k + 1]
-        flow = 0.5 * (self._motion_magnitude(a, c) + self._motion_magnitude(c, a))
-        if flow < self.cfg.keyframe_thresh:
-            self.nonkey[b] = (a, g.pose_cw[b] @ inv_pose(g.pose_cw[a]))
-            g.remove_keyframe(b)
-            self.lk.drop(b)
+        removed = self._remove_redundant_keyframe(self._motion_magnitude)
+        if removed is not None:
+            self.lk.drop(removed)
 
     def _freeze_old(self) -> FactorBatch:
-        g = self.graph
-        kf = g.keyframes
-        old = kf[: max(0, len(kf) - self.cfg.removal_window)]
-        hosts = [h for h in old if (g.p_host == h).any()]
-        batch = g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
-        g.retire_unused(keep_last=self.cfg.removal_window)
+        batch = self._freeze_old_hosts()
         # forward tracking needs the newest keyframe, backward edges the few before it
-        self.lk.keep_only(set(kf[-1 - BACKWARD_KEYFRAMES:]))
+        self.lk.keep_only(set(self.graph.keyframes[-1 - BACKWARD_KEYFRAMES:]))
         return batch
 
     def finish(self) -> FactorBatch:

@@ -361,25 +361,13 @@ class LearnedFrontend(WindowOutputs):
         return FLOW_BETA * flows[0] + (1 - FLOW_BETA) * flows[1]
 
     def _keyframe_removal(self) -> None:
-        g = self.graph
-        kf = g.keyframes
-        k = len(kf) - self.cfg.keyframe_index
-        if k < 1 or k + 1 >= len(kf):
-            return
-        a, b, c = kf[k - 1], kf[k], kf[k + 1]
-        if 0.5 * (self._flow(a, c) + self._flow(c, a)) < self.cfg.keyframe_thresh:
-            self.nonkey[b] = (a, g.pose_cw[b] @ inv_pose(g.pose_cw[a]))
-            g.remove_keyframe(b)
-            self.store.drop(b)
+        removed = self._remove_redundant_keyframe(self._flow)
+        if removed is not None:
+            self.store.drop(removed)
 
     def _freeze_old(self) -> FactorBatch:
-        g = self.graph
-        kf = g.keyframes
-        old = kf[: max(0, len(kf) - self.cfg.removal_window)]
-        hosts = [h for h in old if (g.p_host == h).any()]
-        batch = self._hand_over(g.freeze_hosts(hosts)) if hosts else FactorBatch.empty()
-        g.retire_unused(keep_last=self.cfg.removal_window)
-        self.store.keep_only(set(g.keyframes))
+        batch = self._hand_over(self._freeze_old_hosts())
+        self.store.keep_only(set(self.graph.keyframes))
         return batch
 
     def _hand_over(self, batch: FactorBatch) -> FactorBatch:

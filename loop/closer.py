@@ -9,9 +9,9 @@ dinovo_slam/map_process.py; costs in benchmarks/loop_closure.py):
    keypoints come from these observations and the backend's points.
 3. `after_update(backend, on_correction)`: keyframes whose own patches are now in the backend are processed
    in order: retrieval -> temporal consistency -> verification -> plausibility -> Sim(3) pose graph ->
-   `backend.reseed` + a robust pose constraint in the backend + `on_correction(before, after, scales)`
-   (the backend's poses before and after, the depth scales: the caller moves the frontend window with
-   them; while `corrections_allowed` is False no classical loop is closed); and every
+   `backend.reseed` + a robust pose constraint in the backend + `on_correction(before, after)` (the
+   backend's poses before and after: the caller moves the frontend window with them; while
+   `corrections_allowed` is False no classical loop is closed); and every
    `proximity_every` keyframes, proximity edges (loop/proximity.py) go into the backend as one batch.
    Loops whose constraint later disagrees with the map are removed from the backend by factor index.
 
@@ -39,9 +39,8 @@ from .vocabulary import Vocabulary, to_gray
 
 log = logging.getLogger("dinovo_slam.loop")
 
-# called after a correction with the backend's poses (T_wc per frame) before and after it, and the factor by
-# which it scaled the depths of the structure each frame hosts
-CorrectionHandler = Callable[[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, float]], None]
+# called after a correction with the backend's poses (T_wc per frame) before and after it
+CorrectionHandler = Callable[[dict[int, np.ndarray], dict[int, np.ndarray]], None]
 
 LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a correction
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
@@ -303,7 +302,7 @@ class LoopCloser:
                  "pose graph error %.1f -> %.1f", c.frame_i, c.frame_j, c.source, c.inliers, score, c.frame_j,
                  moved, turned, result.error_before, result.error_after)
         if on_correction is not None:
-            on_correction(poses, backend.poses_wc(sorted(poses)), result.scales)
+            on_correction(poses, backend.poses_wc(sorted(poses)))
         self._check_loops(backend)
         return True
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -33,19 +32,9 @@ def run(data: Path, out: Path, preset: str, *sets: str):
 def drive_and_revisit(drive150: Path, tmp_path_factory) -> Path:
     """The 150-frame loop followed by its first REVISIT frames again: a continuous drive (frame 149 is
     next to frame 0) that revisits the start early enough for a correction to reach the frontend."""
-    root = tmp_path_factory.mktemp("revisit")
-    seq = root / "sequences" / "00"
-    (seq / "image_2").mkdir(parents=True)
-    src = sorted((drive150 / "image_2").glob("*.png"))
-    order = list(range(len(src))) + list(range(REVISIT))
-    for k, i in enumerate(order):
-        (seq / "image_2" / f"{k:06d}.png").symlink_to(src[i])
-    shutil.copy(drive150 / "calib.txt", seq / "calib.txt")
-    (seq / "times.txt").write_text("".join(f"{0.1 * k:.6f}\n" for k in range(len(order))))
-    gt = np.loadtxt(drive150.parents[1] / "poses" / "00.txt").reshape(-1, 12)
-    (root / "poses").mkdir()
-    np.savetxt(root / "poses" / "00.txt", gt[order])
-    return seq
+    from dinovo_slam.synth.revisit import revisit_sequence
+
+    return revisit_sequence(drive150, REVISIT, tmp_path_factory.mktemp("revisit"))
 
 
 def test_inline_and_worker_process_give_the_same_trajectory(drive150: Path, tmp_path: Path) -> None:
