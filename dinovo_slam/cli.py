@@ -129,18 +129,27 @@ def export(
 
 @app.command()
 def synth(
-    world: Annotated[str, typer.Argument(help="driving_loop | indoor_sweep | aliasing")],
+    world: Annotated[str, typer.Argument(help="driving_loop | indoor_sweep | aliasing | city")],
     out_dir: Annotated[Path, typer.Argument(help="where the sequence is written (KITTI layout)")],
     frames: Annotated[Optional[int], typer.Option("--frames", "-n", min=2)] = None,
     seed: Annotated[int, typer.Option("--seed")] = 0,
+    size: Annotated[Optional[str], typer.Option("--size", help="image size WxH, e.g. 640x192 (default: the "
+                                                               "world's own; city: KITTI's 1241x376)")] = None,
+    route: Annotated[str, typer.Option("--route", help="city only: auto (a tour from 3000 frames, else a "
+                                                       "drive) | drive | tour")] = "auto",
 ) -> None:
     """Render a synthetic world with ground-truth poses and depth."""
     from .progress import ProgressCallback
-    from .synth import render_world
+    from .synth import parse_size, render_world
 
+    try:
+        width, height = parse_size(size) if size is not None else (None, None)
+    except ValueError as exc:
+        raise DinovoError(f"--size: {exc}") from None
     bar = ProgressCallback(f"rendering {world}")
     try:
-        seq = render_world(world, out_dir, frames=frames, seed=seed, progress=bar)
+        seq = render_world(world, out_dir, frames=frames, seed=seed, width=width, height=height, progress=bar,
+                           route=route)
     except ValueError as exc:
         raise DinovoError(str(exc)) from None
     finally:
@@ -158,8 +167,7 @@ def demo(
     from .demo import run_demo
 
     _setup_logging(False)
-    summary = run_demo(out, frames=frames, seed=seed)
-    typer.echo(json.dumps(summary, indent=2))
+    run_demo(out, frames=frames, seed=seed, printer=typer.echo)  # prints the summary and its JSON file's path
 
 
 @app.command()

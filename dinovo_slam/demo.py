@@ -1,8 +1,9 @@
 """`dinovo demo`: the embedded default end to end.
 
 Renders the synthetic driving loop once (cached under OUT/worlds), runs it without loop closure (the
-`kitti` preset, the paper's "Ours") and with it (`kitti_loop`, "Ours*"), and prints both ATEs and where
-each run folder's map.ply and trajectory.png are.
+`kitti` preset, the paper's "Ours") and with it (`kitti_loop`, "Ours*"), and prints both ATEs, where
+each run folder's map.ply and trajectory.png are, and the path of OUT/demo_summary.json (every figure of both
+runs, as JSON).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import Any
 from .config import load_config
 from .pipeline import Pipeline
 from .progress import ProgressCallback
+from .run_folder import write_json
 
 log = logging.getLogger("dinovo_slam.demo")
 
@@ -57,9 +59,13 @@ def _run_one(label: str, preset: str, seq: Path, out: Path, seed: int, overrides
             else None}
 
 
+SUMMARY_FILE = "demo_summary.json"
+
+
 def run_demo(out: Path, frames: int = 600, seed: int = 0, show_progress: bool | None = None,
              overrides: list[str] | None = None, printer=print) -> dict[str, Any]:
-    """Render (cached), run both presets, print the comparison; returns the summary."""
+    """Render (cached), run both presets, print the comparison and where each run's files are; write the
+    whole summary to OUT/demo_summary.json (the printout names it) and return it."""
     out = Path(out)
     seq = render_cached(DEMO_WORLD, out / "worlds", frames, seed)
     runs = [_run_one(label, preset, seq, out / "runs", seed, list(overrides or []), show_progress)
@@ -72,8 +78,15 @@ def run_demo(out: Path, frames: int = 600, seed: int = 0, show_progress: bool | 
         else:
             printer(head + f"{ate:.3f} m over {r['path_length_m']:.1f} m of path ({r['ate_percent_of_path']:.2f}%)")
         if r.get("run_dir"):
-            printer(f"  run folder {r['run_dir']}  map: {r.get('map')}  plot: {r.get('plot')}")
+            printer(f"  run folder {r['run_dir']}")
+            printer(f"    map:  {r.get('map') or '(not written)'}")
+            printer(f"    plot: {r.get('plot') or '(not written)'}")
     base, loop = (r.get("ate_rmse_m") for r in runs)
     if base is not None and loop is not None and base > 0:
         printer(f"loop closure changes the ATE by {100.0 * (loop - base) / base:+.1f}%")
-    return {"sequence": str(seq), "frames": frames, "seed": seed, "runs": runs}
+    summary_path = out / SUMMARY_FILE
+    summary = {"sequence": str(seq), "frames": frames, "seed": seed, "summary_json": str(summary_path),
+               "runs": runs}
+    write_json(summary_path, summary)
+    printer(f"summary of both runs (JSON): {summary_path}")
+    return summary

@@ -188,6 +188,39 @@ def apply_sim3(traj: Trajectory, sim3: np.ndarray) -> Trajectory:
     return Trajectory(traj.timestamps.copy(), poses, traj.has_timestamps, traj.source)
 
 
+def constant_velocity_ate(gt_positions: np.ndarray, timestamps: np.ndarray | None = None) -> float:
+    """ATE RMSE (Sim(3) aligned) of the trivial baseline: a straight line at constant velocity.
+
+    The baseline trajectory is p_k = (t_k - t_0) v (p_k = k v without timestamps) for any v != 0. After the
+    Sim(3) alignment of `evaluate` (best s R, t in the least-squares sense) direction and speed of v do not
+    matter: s R v ranges over every vector, so the aligned line is the least-squares straight-line fit of
+    the ground truth against time, and the ATE is the RMSE of that fit's residuals. It is computed in
+    closed form because evo's Umeyama refuses collinear points (degenerate covariance). Use it as the floor
+    a method must beat: any estimate no better than this has recovered nothing of the path's shape.
+
+    gt_positions: (N, 3) ground-truth positions (metres), N >= 3; timestamps: (N,) seconds or None.
+    """
+    p = np.asarray(gt_positions, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise TrajectoryError(f"ground-truth positions must have shape (N, 3), got {p.shape}")
+    n = p.shape[0]
+    if n < MIN_MATCHED_POSES:
+        raise TrajectoryError(f"{n} ground-truth positions; at least {MIN_MATCHED_POSES} are needed")
+    t = np.arange(n, dtype=np.float64) if timestamps is None else np.asarray(timestamps, np.float64).reshape(-1)
+    if t.shape[0] != n:
+        raise TrajectoryError(f"{t.shape[0]} timestamps for {n} ground-truth positions")
+    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(p)):
+        raise TrajectoryError("ground-truth positions and timestamps must be finite")
+    tc = t - t.mean()
+    denom = float(tc @ tc)
+    if denom <= 0.0:
+        raise TrajectoryError("all timestamps are equal: a constant-velocity baseline needs elapsed time")
+    pc = p - p.mean(axis=0)
+    w = (tc @ pc) / denom  # aligned velocity s R v, (3,)
+    resid = pc - np.outer(tc, w)
+    return float(np.sqrt(np.mean(np.sum(resid * resid, axis=1))))
+
+
 def _human_report(m: Metrics, files: list[Path]) -> str:
     lines = [
         f"ATE RMSE: {m.ate_rmse_m:.6f} m",
@@ -252,6 +285,7 @@ __all__ = [
     "Metrics",
     "apply_sim3",
     "associate",
+    "constant_velocity_ate",
     "eval_command",
     "evaluate",
     "umeyama_alignment",

@@ -5,6 +5,7 @@ One run of the synthetic drive (first 40 of 150 frames, 640x192) serves every te
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -209,3 +210,10 @@ def test_demo_runs_both_presets_and_leaves_map_and_plot(drive150, tmp_path):
     text = "\n".join(lines)
     assert "ATE RMSE without loop closure (kitti): " in text and "ATE RMSE with loop closure (kitti_loop): " in text
     assert text.count("run folder ") == 2
+    for r in summary["runs"]:  # each run's folder, map and plot are printed
+        assert f"run folder {r['run_dir']}" in text and r["map"] in text and r["plot"] in text
+    # the full summary goes to a file the printout names, not to the console
+    summary_file = tmp_path / "demo_summary.json"
+    assert lines[-1] == f"summary of both runs (JSON): {summary_file}"
+    assert json.loads(summary_file.read_text()) == json.loads(json.dumps(summary))
+    assert "{" not in text

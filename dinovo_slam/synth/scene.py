@@ -51,6 +51,7 @@ class SceneBuilder:
         self._faces: list[np.ndarray] = []
         self._nv = 0
         self.boxes: list[dict] = []  # centre, size, yaw, z0 of every box (for tests and world.json)
+        self._dynamic_from: int | None = None  # triangles from here on move (cast per frame, not in the BVH)
         # (centre, unit normal, half of the shorter side) of every quad: known points of the world for tests
         self.landmarks: list[tuple[np.ndarray, np.ndarray, float]] = []
 
@@ -85,6 +86,13 @@ class SceneBuilder:
         self._tri_face.append(np.full(len(tris), face_id, np.int64))
         self._nv += len(verts)
 
+    def triangle_count(self) -> int:
+        return sum(len(t) for t in self._tris)
+
+    def begin_dynamic(self) -> None:
+        """Everything added from now on moves: the scene shades it but leaves it out of its static BVH."""
+        self._dynamic_from = self.triangle_count()
+
     def quad(self, p0, edge_u, edge_v, material: Material, landmark: bool = True) -> int:
         """Rectangle p0, p0+U, p0+U+V, p0+V, textured from p0 along U (u) and V (v)."""
         p0 = np.asarray(p0, np.float64)
@@ -99,7 +107,7 @@ class SceneBuilder:
         return fid
 
     def box(self, center_xy, size, yaw: float, side: Material, top: Material | None = None,
-            z0: float = 0.0, record: bool = True) -> None:
+            z0: float = 0.0, record: bool = True, landmark: bool = True) -> None:
         """An upright box: footprint centre (x, y), size (length along yaw, width, height), from z0 up.
 
         Side faces are textured left to right as seen from outside, v pointing down from the top edge
@@ -117,9 +125,9 @@ class SceneBuilder:
         for i in range(4):
             a, b = corners[i], corners[(i + 1) % 4]
             # outside is to the right of a->b (CCW footprint): seen from outside, a is on the left
-            self.quad(a + up, b - a, -up, side)
+            self.quad(a + up, b - a, -up, side, landmark)
         if top is not None:
-            self.quad(corners[0] + up, corners[1] - corners[0], corners[3] - corners[0], top)
+            self.quad(corners[0] + up, corners[1] - corners[0], corners[3] - corners[0], top, landmark)
         if record:
             self.boxes.append({"center": [cx, cy], "z0": z0, "size": [lx, ly, h], "yaw": float(yaw)})
 
@@ -135,7 +143,7 @@ class SceneBuilder:
         lm_n = np.array([n for _, n, _ in self.landmarks]).reshape(-1, 3) @ R.T
         lm_r = np.array([r for _, _, r in self.landmarks], np.float64)
         return Scene(verts, np.concatenate(self._tris), np.concatenate(self._tri_face), faces, self.bank,
-                     sky.transformed(R), lm_p, lm_n, lm_r)
+                     sky.transformed(R), lm_p, lm_n, lm_r, static_triangles=self._dynamic_from)
 
 
 @dataclass(frozen=True)
@@ -171,7 +179,7 @@ class Scene:
     """A frozen world in the world frame; `render(T_wc, K, w, h)` gives RGB uint8 and z-depth (m)."""
 
     def __init__(self, verts, tris, tri_face, faces, bank: TextureBank, sky: SkyModel, landmark_points,
-                 landmark_normals, landmark_radius) -> None:
+                 landmark_normals, landmark_radius, static_triangles: int | None = None) -> None:
         import open3d as o3d
 
         self.vertices = verts
@@ -183,10 +191,12 @@ class Scene:
         self.landmark_points = landmark_points
         self.landmark_normals = landmark_normals
         self.landmark_radius = landmark_radius  # the face extends at least this far around the point
+        # triangles [static_triangles:] move: shaded from the same table, cast per frame by their owner
+        self.static_triangles = len(tris) if static_triangles is None else int(static_triangles)
         self._o3d = o3d
         self._rc = o3d.t.geometry.RaycastingScene()
         self._rc.add_triangles(o3d.core.Tensor(verts.astype(np.float32)),
-                               o3d.core.Tensor(tris.astype(np.uint32)))
+                               o3d.core.Tensor(tris[:self.static_triangles].astype(np.uint32)))
         self._table_t = np.ascontiguousarray(self._triangle_table().T)
         self._ray_cache: dict[tuple, tuple] = {}
         self._sky_tex = bank.index("sky")
@@ -241,7 +251,12 @@ class Scene:
 
         Depth 0 marks sky and surfaces beyond MAX_DEPTH_M (which are still drawn).
         """
-        r = self.cast(T_wc, K, width, height)
+        return self.shade(self.cast(T_wc, K, width, height), K, width, height)
+
+    def shade(self, r: dict[str, np.ndarray], K: Intrinsics, width: int, height: int,
+              gain: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """`render` from the rays of `cast` (which a caller may have edited); `gain` scales the colour
+        before it is quantised (an exposure change)."""
         t = r["t"]
         hit = np.isfinite(t)
         focal = np.float32(min(K.fx, K.fy))
@@ -253,7 +268,7 @@ class Scene:
         miss = np.flatnonzero(~hit)
         if miss.size:
             colour[:, miss] = self._shade_sky(r["dirs"][miss], focal)
-        colour *= np.float32(255.0)
+        colour *= np.float32(255.0 * gain)
         colour += np.float32(0.5)
         np.clip(colour, 0.0, 255.0, out=colour)
         planes = colour.astype(np.uint8).reshape(3, height, width)

@@ -8,7 +8,7 @@ so the camera path does not depend on how the buildings were drawn.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, ClassVar
 
 import numpy as np
 
@@ -17,7 +17,8 @@ from .paths import (DrivePlan, Route, drive_poses, path_length, rounded_rect_rou
 from .scene import Material, Scene, SceneBuilder, SkyModel
 from .textures import standard_bank
 
-WORLDS: tuple[str, ...] = ("driving_loop", "indoor_sweep", "aliasing")
+WORLDS: tuple[str, ...] = ("driving_loop", "indoor_sweep", "aliasing", "city")
+ROUTES: tuple[str, ...] = ("auto", "drive", "tour")  # the city's route modes (city_route.py)
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,7 @@ class WorldDefaults:
     focal_per_width: float  # fx = fy = focal_per_width * width
     fps: float
     loop: bool
+    intrinsics: tuple[float, float, float, float] | None = None  # fx, fy, cx, cy at width x height (else centred)
 
 
 # KITTI 03+: 1226 x 370, fx = 707.09 -> 640 x 192 at fx = 369; indoor: 640 x 480 at f = 500.
@@ -35,6 +37,8 @@ DEFAULTS: dict[str, WorldDefaults] = {
     "driving_loop": WorldDefaults(600, 640, 192, 707.0912 / 1226.0, 10.0, True),
     "indoor_sweep": WorldDefaults(300, 640, 480, 500.0 / 640.0, 30.0, False),
     "aliasing": WorldDefaults(600, 640, 192, 707.0912 / 1226.0, 10.0, True),
+    # KITTI 00-02 calibration at its own size
+    "city": WorldDefaults(500, 1241, 376, 718.856 / 1241.0, 10.0, False, (718.856, 718.856, 607.1928, 185.2157)),
 }
 _WORLD_IDS = {name: i + 1 for i, name in enumerate(WORLDS)}
 STEP_M = 0.7  # target metres per frame on the street worlds (KITTI-like at 10 Hz)
@@ -162,13 +166,14 @@ class _BoxSpec:
 class _Street:
     """Places boxes given in side-local coordinates (a along, b outward), with a road clearance test."""
 
-    def __init__(self, sb: SceneBuilder, plan: StreetPlan) -> None:
+    def __init__(self, sb: SceneBuilder, sides: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]],
+                 route_xy: np.ndarray) -> None:
         self.sb = sb
-        self.plan = plan
-        self.route_xy = plan.route.points
+        self.sides = sides
+        self.route_xy = route_xy
 
     def to_map(self, side: int, a: float, b: float) -> np.ndarray:
-        o, d, n, _ = self.plan.sides[side]
+        o, d, n, _ = self.sides[side]
         return o + a * d + b * n
 
     def clear(self, centre_xy: np.ndarray, half: tuple[float, float], yaw: float, clearance: float) -> bool:
@@ -180,7 +185,7 @@ class _Street:
         return not bool(inside.any())
 
     def place(self, side: int, spec: _BoxSpec, clearance: float, record: bool = True) -> bool:
-        _, d, _, _ = self.plan.sides[side]
+        _, d, _, _ = self.sides[side]
         yaw = float(np.arctan2(d[1], d[0]))
         centre = self.to_map(side, spec.a, spec.b)
         if not self.clear(centre, (spec.length / 2, spec.depth / 2), yaw, clearance):
@@ -233,17 +238,21 @@ def _furniture(rng, a0: float, a1: float, sign: float, near: bool) -> list[_BoxS
             out.append(_BoxSpec(a, b, cs, cs, rng.uniform(2.0, 3.0), leaves, leaves, z0=2.4))
         a += rng.uniform(9.0, 16.0)
     a = a0 + rng.uniform(0, 4)
-    paints = ("fbm0", "fbm1", "fbm2", "fbm3", "wallpaper1")
     while a < a1 - 4.5:
         if rng.random() < (0.3 if near else 0.55):
-            paint = Material(paints[rng.integers(0, len(paints))], 2.5, tuple(rng.uniform(0.5, 1.1, 3)),
-                             detail_weight=0.3, detail_size_m=0.3)
-            glass = Material("fbm3", 1.5, (0.45, 0.5, 0.6), detail_weight=0.3, detail_size_m=0.3)
-            b = sign * (ROAD_HALF_M - 1.2)
-            out.append(_BoxSpec(a + 2.1, b, 4.2, 1.8, 0.95, paint, paint, z0=0.05))
-            out.append(_BoxSpec(a + 2.0, b, 2.2, 1.55, 0.55, glass, paint, z0=1.0))
+            out += _car(rng, a, sign * (ROAD_HALF_M - 1.2))
         a += rng.uniform(6.5, 9.0)
     return out
+
+
+def _car(rng, a: float, b: float) -> list[_BoxSpec]:
+    """A 4.2 x 1.8 x 1.55 m car from a to a + 4.2 along the street: painted body, glass cabin."""
+    paints = ("fbm0", "fbm1", "fbm2", "fbm3", "wallpaper1")
+    paint = Material(paints[rng.integers(0, len(paints))], 2.5, tuple(rng.uniform(0.5, 1.1, 3)),
+                     detail_weight=0.3, detail_size_m=0.3)
+    glass = Material("fbm3", 1.5, (0.45, 0.5, 0.6), detail_weight=0.3, detail_size_m=0.3)
+    return [_BoxSpec(a + 2.1, b, 4.2, 1.8, 0.95, paint, paint, z0=0.05),
+            _BoxSpec(a + 2.0, b, 2.2, 1.55, 0.55, glass, paint, z0=1.0)]
 
 
 def _ground_and_road(sb: SceneBuilder, st: _Street, plan: StreetPlan, rng) -> None:
@@ -322,7 +331,7 @@ def _ground_and_road(sb: SceneBuilder, st: _Street, plan: StreetPlan, rng) -> No
 def _build_street(plan: StreetPlan, seed: int, world: str) -> SceneBuilder:
     rng = _rng(seed, world, 2)
     sb = SceneBuilder(standard_bank(seed))
-    st = _Street(sb, plan)
+    st = _Street(sb, plan.sides, plan.route.points)
     mats = _facade_materials(rng)
     _ground_and_road(sb, st, plan, rng)
     kerb = ROAD_HALF_M + 2.0  # building fronts at least this far from the centreline
@@ -515,6 +524,11 @@ class SynthWorld:
     plan: object
     _builder: Callable[[], SceneBuilder] = field(repr=False, default=None)  # type: ignore[assignment]
     _scene: Scene | None = field(repr=False, default=None)
+    grey_camera: ClassVar[bool] = False  # the writer adds image_0 (8-bit grey) to image_2
+
+    def extra_files(self) -> dict[str, str]:
+        """Further text files for the writer: name (relative to OUT_DIR) -> content."""
+        return {}
 
     @property
     def scene(self) -> Scene:
@@ -584,20 +598,45 @@ def image_size(world: str, width: int | None, height: int | None) -> tuple[int, 
     return int(width), int(height)
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """'WxH' (e.g. '640x192') -> (W, H); anything else is a ValueError that shows the expected form."""
+    parts = str(text).strip().lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        raise ValueError(f"image size must look like WxH, e.g. 640x192; got {text!r}")
+    w, h = int(parts[0]), int(parts[1])
+    if w < 8 or h < 8:
+        raise ValueError(f"image size {w}x{h} is too small (at least 8x8)")
+    return w, h
+
+
 def world_intrinsics(world: str, width: int, height: int) -> Intrinsics:
-    f = DEFAULTS[check_world(world)].focal_per_width * width
+    d = DEFAULTS[check_world(world)]
+    if d.intrinsics is not None:  # a real camera's calibration, scaled to the requested size
+        return Intrinsics(*d.intrinsics).scaled(width / d.width, height / d.height)
+    f = d.focal_per_width * width
     return Intrinsics(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
 def build_world(world: str, frames: int | None = None, seed: int = 0, width: int | None = None,
-                height: int | None = None) -> SynthWorld:
-    """Plan a world (poses, intrinsics); its scene (textures, triangles) is built on first render."""
+                height: int | None = None, route: str = "auto") -> SynthWorld:
+    """Plan a world (poses, intrinsics); its scene (textures, triangles) is built on first render.
+
+    `route` chooses the city's route mode (auto | drive | tour); the other worlds have one route.
+    """
     check_world(world)
+    if route not in ROUTES:
+        raise ValueError(f"unknown route mode {route!r}; choose one of: {', '.join(ROUTES)}")
+    if route != "auto" and world != "city":
+        raise ValueError(f"route={route!r} applies to the city world only, not {world!r}")
     d = DEFAULTS[world]
     frames = d.frames if frames is None else int(frames)
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     w, h = image_size(world, width, height)
+    if world == "city":
+        from .city import build_city  # city builds on this module's street helpers
+
+        return build_city(frames, int(seed), w, h, world_intrinsics(world, w, h), route)
     plan = _plan(world, frames, seed)
     poses_mc = plan.poses_mc
     T_wm = np.linalg.inv(poses_mc[0])

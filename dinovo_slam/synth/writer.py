@@ -6,7 +6,9 @@ OUT_DIR/poses/00.txt                    12 numbers a line: row-major 3x4 T_wc (w
 OUT_DIR/sequences/00/calib.txt          P0..P3: the same K [I | 0] (zero baseline)
 OUT_DIR/sequences/00/times.txt          one timestamp (s) a line
 OUT_DIR/sequences/00/image_2/%06d.png   RGB 8-bit
+OUT_DIR/sequences/00/image_0/%06d.png   grey 8-bit, worlds with a grey camera (city; the reader prefers it)
 OUT_DIR/sequences/00/depth/%06d.png     uint16, z-depth in metres = value / 256, 0 = no hit / too far
+OUT_DIR/exposure.txt                    city: the exposure gain of each frame
 ```
 """
 from __future__ import annotations
@@ -52,6 +54,8 @@ def write_layout(world: SynthWorld, out_dir: Path) -> Path:
     """Everything but the images: calib, times, poses, world.json. Returns the sequence folder."""
     seq = out_dir / "sequences" / SEQUENCE
     (seq / "image_2").mkdir(parents=True, exist_ok=True)
+    if world.grey_camera:
+        (seq / "image_0").mkdir(parents=True, exist_ok=True)
     (seq / "depth").mkdir(parents=True, exist_ok=True)
     (out_dir / "poses").mkdir(parents=True, exist_ok=True)
     K = world.intrinsics.matrix()
@@ -60,6 +64,8 @@ def write_layout(world: SynthWorld, out_dir: Path) -> Path:
     (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in world.times))
     (out_dir / "poses" / f"{SEQUENCE}.txt").write_text(
         "".join(_fmt_row(T[:3, :4].ravel()) + "\n" for T in world.poses_wc))
+    for name, text in world.extra_files().items():
+        (out_dir / name).write_text(text)
     return seq
 
 
@@ -84,31 +90,40 @@ def _remove_stale(folder: Path, frames: int) -> None:
 
 
 def render_world(world: str, out_dir: Path, frames: int | None = None, seed: int = 0, width: int | None = None,
-                 height: int | None = None, progress: Callable[[int, int], None] | None = None) -> Path:
+                 height: int | None = None, progress: Callable[[int, int], None] | None = None,
+                 route: str = "auto") -> Path:
     """Render `world` into `out_dir` in the KITTI odometry layout; returns the sequence folder.
 
     Deterministic: the same arguments give byte-identical files. Unknown worlds raise ValueError.
+    `route` is the city's route mode (auto | drive | tour).
     """
-    w = build_world(world, frames, seed, width, height)
+    w = build_world(world, frames, seed, width, height, route=route)
     out_dir = Path(out_dir)
     seq = write_layout(w, out_dir)
-    img_dir, depth_dir = seq / "image_2", seq / "depth"
+    img_dir, grey_dir, depth_dir = seq / "image_2", seq / "image_0", seq / "depth"
     _remove_stale(img_dir, w.frames)
     _remove_stale(depth_dir, w.frames)
+    if grey_dir.is_dir():  # a world without a grey camera over an earlier city: the reader would pick image_0
+        _remove_stale(grey_dir, w.frames if w.grey_camera else 0)
+        if not w.grey_camera and not any(grey_dir.iterdir()):
+            grey_dir.rmdir()
     rgb_params, depth_params = _png_params()
 
     def write(k: int, rgb: np.ndarray, depth: np.ndarray) -> None:
         name = f"{k:06d}.png"
         if not cv2.imwrite(str(img_dir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), rgb_params):
             raise DatasetError(f"cannot write {img_dir / name}")
+        if w.grey_camera and not cv2.imwrite(str(grey_dir / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY),
+                                             rgb_params):
+            raise DatasetError(f"cannot write {grey_dir / name}")
         if not cv2.imwrite(str(depth_dir / name), depth_to_png16(depth), depth_params):
             raise DatasetError(f"cannot write {depth_dir / name}")
 
-    scene = w.scene
+    _ = w.scene  # built before the loop (textures, triangles)
     pending = []
     with ThreadPoolExecutor(max_workers=1) as pool:  # PNG encoding overlaps the next frame's rendering
         for k in range(w.frames):
-            rgb, depth = scene.render(w.poses_wc[k], w.intrinsics, w.width, w.height)
+            rgb, depth = w.render(k)
             pending.append(pool.submit(write, k, rgb, depth))
             if len(pending) > 4:
                 pending.pop(0).result()
