@@ -19,11 +19,12 @@ MIN_SCALE_BASELINE = 1e-6  # map units: a frame this close to the first one cann
 WEAK_POSE_SIGMA_ROT = 1.0  # rad: every other frame, so a frame seen by too few edges stays determined
 WEAK_POSE_SIGMA_TRANS = 10.0  # map units
 # Every landmark gets an isotropic prior of sigma = depth * LANDMARK_PRIOR_PIXELS * pixel_sigma / f, i.e. as
-# weak as the lateral constraint of one observation blown up to 5000 px: a landmark with no parallax keeps a
-# solvable 3x3 block (its depth information ~4e-8 of its lateral information; GTSAM's Cholesky refuses
-# ratios near 1e-9), while its pull on a landmark that has parallax stays far below the data's (in the
-# synthetic tests: landmark bias < 1e-3 of the initial depth error).
-LANDMARK_PRIOR_PIXELS = 5000.0
+# weak as the lateral constraint of one observation blown up to 2000 px: a landmark with no parallax keeps a
+# solvable 3x3 block, while its pull on a landmark that has parallax stays far below the data's (in the
+# synthetic tests: landmark bias < 1e-3 of the initial depth error). 5000 px was measured too weak: on the
+# city world iSAM2 threw IndeterminantLinearSystem on ordinary two-observation landmarks near the image
+# border in a turn, and the batches lost that way (500+ factors each) doubled the map's scale; 2000: none.
+LANDMARK_PRIOR_PIXELS = 2000.0
 POSE_CHECK_TOL = 1e-4  # how far from a rotation a guess's 3x3 block may be before it is refused
 
 

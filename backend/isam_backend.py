@@ -71,6 +71,11 @@ from . import factors as F
 
 log = logging.getLogger(__name__)
 
+# Patches farther than this many times the batch's median depth are not inserted: a point near infinity (sky,
+# far skyline; the frontend clamps such depths at its bound) constrains no translation, and its depth direction
+# is so weakly determined that iSAM2's elimination throws IndeterminantLinearSystem on it (measured on the city
+# world: whole batches lost, the map's scale off by 2x)
+FAR_DEPTH_RATIO = 30.0
 MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
@@ -185,7 +190,7 @@ class IsamBackend:
         self._scale_frame: int | None = None
         self._counts = dict(batches=0, edges_received=0, edges_inserted=0, edges_below_min_weight=0,
                             edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
-                            patches_invalid=0, pose_constraints=0, factors_removed=0)
+                            patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0)
 
         # ---- iSAM2 side (worker thread in asynchronous mode; guarded by self._lock) ----
         self._lm_relin: float | None = None  # landmark relinearisation threshold, set by the first landmarks
@@ -639,10 +644,16 @@ class IsamBackend:
         # ---- which patches go in now ----
         insert: list[tuple[int, _Pending]] = []
         candidates = list(new_desc.items()) + [(p, self._p_pending[p]) for p in by_patch if p in self._p_pending]
+        inv_depths = [d.inv_depth for _, d in candidates if math.isfinite(d.inv_depth) and d.inv_depth > 0.0]
+        min_inv_depth = float(np.median(inv_depths)) / FAR_DEPTH_RATIO if inv_depths else 0.0
         for pid, desc in candidates:
             if not (math.isfinite(desc.inv_depth) and desc.inv_depth > 0.0):
                 c["patches_invalid"] += 1
                 log.debug("patch %d: invalid inverse depth %r or pixel; not inserted", pid, desc.inv_depth)
+                self._p_pending.pop(pid, None)
+                continue
+            if desc.inv_depth < min_inv_depth:
+                c["patches_far"] += 1
                 self._p_pending.pop(pid, None)
                 continue
             for e in by_patch.get(pid, ()):

@@ -221,6 +221,26 @@ def constant_velocity_ate(gt_positions: np.ndarray, timestamps: np.ndarray | Non
     return float(np.sqrt(np.mean(np.sum(resid * resid, axis=1))))
 
 
+def window_scale_ratios(aligned_positions: np.ndarray, gt_positions: np.ndarray, window: int = 50) -> np.ndarray:
+    """Scale drift: estimated / true path length over consecutive `window`-frame windows, for an estimate
+    already Sim(3)-aligned to the ground truth once for the whole run (`Metrics.aligned_estimate`). A run
+    without drift gives ~1 everywhere; windows of a tail shorter than half a window are left out."""
+    a = np.asarray(aligned_positions, np.float64)
+    g = np.asarray(gt_positions, np.float64)
+    if a.shape != g.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise TrajectoryError(f"positions must be two (N, 3) arrays of one shape, got {a.shape} and {g.shape}")
+    da = np.linalg.norm(np.diff(a, axis=0), axis=1)
+    dg = np.linalg.norm(np.diff(g, axis=0), axis=1)
+    out = []
+    for s in range(0, len(dg), window):
+        e = min(s + window, len(dg))
+        if e - s < max(1, window // 2) and out:
+            break
+        true = dg[s:e].sum()
+        out.append(da[s:e].sum() / true if true > 0 else np.nan)
+    return np.asarray(out)
+
+
 def _human_report(m: Metrics, files: list[Path]) -> str:
     lines = [
         f"ATE RMSE: {m.ate_rmse_m:.6f} m",
@@ -289,4 +309,5 @@ __all__ = [
     "eval_command",
     "evaluate",
     "umeyama_alignment",
+    "window_scale_ratios",
 ]

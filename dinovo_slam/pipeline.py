@@ -104,6 +104,7 @@ class Pipeline:
         self.feedbacks = 0
         self.count = 0  # frames tracked so far: the clock of the map worker's lag
         self._start_map_record()
+        self._start_health()
         self.status, self.error = "ok", None
         self.t_start = time.perf_counter()
         try:
@@ -174,6 +175,7 @@ class Pipeline:
         batch = self.frontend.track(frame)
         self.count += 1
         self._check_frontend_finite(frame.index, batch)
+        self._sample_health(frame.index)
         self.viewer.on_frame(frame, self.frontend, self.map if self.cfg.backend.enabled else None)
         self._hand_over(batch)
         self._apply_corrections(self.map.due(self.count))
@@ -237,6 +239,7 @@ class Pipeline:
         if self.skipped:
             metrics["skipped_frames"] = self.skipped
         metrics["backend_feedbacks"] = self.feedbacks
+        metrics["health"] = self._health_records()
         traj = None
         try:
             traj = self._trajectory()
@@ -314,6 +317,36 @@ class Pipeline:
         if self.image_size is not None:  # map.npz: what `dinovo export` builds its files from
             save_map(self.run_dir / MAP_FILE, build_map(est, self.sequence.intrinsics, self.image_size,
                                                         self.observations))
+
+    # --- health record: degenerate stretches named without ground truth (dinovo_slam/health.py) -------
+    def _start_health(self) -> None:
+        from .health import HealthMonitor
+
+        self.health = HealthMonitor(min_tracked=max(1, self.cfg.frontend.patches_per_frame // 2))
+        self._health_broken = False
+
+    def _sample_health(self, index: int) -> None:
+        """One sample per tracked frame; a failing sample costs the health record, never the run."""
+        if self._health_broken:
+            return
+        try:
+            sample = self.frontend.health_sample(self.cfg.backend.min_weight)
+            self.health.add(index, sample, int(self.frontend.stats().get("reinitialisations", 0)))
+        except Exception:  # noqa: BLE001 - a diagnostic must not stop tracking
+            log.exception("frame %d: health sample failed; no further health samples this run", index)
+            self._health_broken = True
+
+    def _health_records(self) -> list[dict[str, Any]]:
+        """Per-segment health records for metrics.json, and the end-of-run line ("health: ok" or the
+        degraded stretches)."""
+        try:
+            records = self.health.finish()
+            line = self.health.summary()
+        except Exception as exc:  # noqa: BLE001 - metrics.json must still be written
+            log.exception("health record failed")
+            return [{"error": f"{type(exc).__name__}: {exc}"}]
+        (log.info if all(r["status"] == "ok" for r in records) else log.warning)(line)
+        return records
 
     # --- map record, finiteness guards, live view, tracking loss (tools around the core) -------------
     def _start_map_record(self) -> None:

@@ -26,9 +26,11 @@ def build_frontend(cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "c
             "depth_anything_v2_vits.pth plus training (dinovo train), DPVO's dpvo.pth for frontend.kind=dpvo; "
             "--set frontend.weights=random for an untrained network (tests and benchmarks only); "
             "or --set frontend.kind=classical, the weight-free frontend")
-    from .learned import LearnedFrontend
+    from .learned import STRIDE, LearnedFrontend
 
-    return LearnedFrontend(cfg, intrinsics, device=device, seed=seed, net=_learned_net(cfg, device, seed))
+    frontend = LearnedFrontend(cfg, intrinsics, device=device, seed=seed, net=_learned_net(cfg, device, seed))
+    frontend.health_pixel_scale = float(STRIDE)  # its graph lives at 1/STRIDE resolution; health in image pixels
+    return frontend
 
 
 RANDOM_WEIGHTS = "random"

@@ -26,10 +26,9 @@ Solve: the depths are eliminated by the Schur complement (``H_dd`` is diagonal, 
 ``S = H_pp - H_pd H_dd^-1 H_dp`` is factored by Cholesky (falling back to a least-squares solve if the
 factorisation fails), the depth steps are back-substituted, and the inverse depths are clamped into
 ``[min_inv_depth, max_inv_depth]``.  The normal equations are assembled without any Python loop over
-edges: the pose-pose block as one matrix product of the edge Jacobians laid out over the free poses, the
-pose-depth and depth blocks with ``index_add`` per patch.  The reduced system is dense over the free
-poses, and the assembly costs O(E x free poses) memory: right for a sliding window (tens of frames),
-not for a global problem of thousands.
+edges: each edge's 6x6 pose blocks and its pose-depth rows are summed into place with ``index_add``
+(O(E) work). The reduced system is dense over the free poses and the pose-depth block is dense over
+patches x poses: right for a sliding window (tens of frames), not for a global problem of thousands.
 
 Everything is out-of-place and differentiable: gradients flow from the returned poses and depths into
 ``target``, ``weight``, the input poses and depths (masks and clamps are piecewise constant).
@@ -99,23 +98,29 @@ def _normal_equations(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Assemble ``H_pp`` (6n, 6n), ``b_p`` (6n,), ``H_pd`` (6n, M), ``H_dd`` (M,), ``b_d`` (M,).
 
-    ``a`` / ``b`` are the host / target pose blocks of the edges (``n`` for a fixed pose). The pose part
-    of the edge Jacobians is laid out densely, ``A`` (E, 2, 6 (n + 1)) with ``J_host`` in block ``a`` and
-    ``J_target`` in block ``b`` (fixed poses share the last block, dropped), so ``H_pp = A^T W A`` is one
-    matrix product; the pose-depth blocks are summed per patch with ``index_add``.
+    ``a`` / ``b`` are the host / target pose blocks of the edges (``n`` for a fixed pose: fixed poses share
+    that extra block, dropped at the end). Each edge contributes four 6x6 blocks (host-host, host-target,
+    target-host, target-target), summed into the (n + 1)^2 block grid with ``index_add``: O(E) work, where
+    laying the Jacobians out densely over all poses costs O(E n^2). A masked edge has zero Jacobians, so it
+    adds nothing wherever it points.
     """
-    E, n1, m = r.shape[0], n + 1, 6 * n
-    e = torch.arange(E, device=r.device)[:, None]
-    axis = torch.arange(2, device=r.device)[None, :]
-    # a == b only when both poses are fixed (the extra block, dropped) or for a masked edge (zero rows),
-    # so plain assignment (no accumulation) is exact.
-    A = torch.zeros(E, 2, n1, 6, dtype=r.dtype, device=r.device)
-    A = A.index_put((e, axis, a[:, None]), Ji).index_put((e, axis, b[:, None]), Jj).reshape(E, 2, 6 * n1)
-    WA = w[..., None] * A
-    H = (WA.reshape(2 * E, 6 * n1).T @ A.reshape(2 * E, 6 * n1))[:m, :m]
-    bp = (WA.reshape(2 * E, 6 * n1).T @ r.reshape(2 * E))[:m]
-    Epd = torch.zeros(M, 6 * n1, dtype=r.dtype, device=r.device).index_add(0, kk, (WA * Jd).sum(1))[:, :m].T
-    jd = Jd[..., 0]
+    n1, m = n + 1, 6 * n
+    wJi, wJj = w[..., None] * Ji, w[..., None] * Jj  # (E, 2, 6)
+    Hii = wJi.transpose(1, 2) @ Ji
+    Hij = wJi.transpose(1, 2) @ Jj
+    Hjj = wJj.transpose(1, 2) @ Jj
+    blocks = torch.zeros(n1 * n1, 6, 6, dtype=r.dtype, device=r.device)
+    blocks = (blocks.index_add(0, a * n1 + a, Hii).index_add(0, a * n1 + b, Hij)
+              .index_add(0, b * n1 + a, Hij.transpose(1, 2)).index_add(0, b * n1 + b, Hjj))
+    H = blocks.view(n1, n1, 6, 6).permute(0, 2, 1, 3).reshape(6 * n1, 6 * n1)[:m, :m]
+    gi = (wJi * r[..., None]).sum(1)  # (E, 6)
+    gj = (wJj * r[..., None]).sum(1)
+    bp = torch.zeros(n1, 6, dtype=r.dtype, device=r.device).index_add(0, a, gi).index_add(0, b, gj).reshape(-1)[:m]
+    jd = Jd[..., 0]  # (E, 2)
+    pi = (wJi * jd[..., None]).sum(1)  # host pose-depth coupling (E, 6)
+    pj = (wJj * jd[..., None]).sum(1)
+    Epd = (torch.zeros(M * n1, 6, dtype=r.dtype, device=r.device).index_add(0, kk * n1 + a, pi)
+           .index_add(0, kk * n1 + b, pj).view(M, 6 * n1)[:, :m].T)
     C = torch.zeros(M, dtype=r.dtype, device=r.device).index_add(0, kk, (w * jd * jd).sum(-1))
     bd = torch.zeros(M, dtype=r.dtype, device=r.device).index_add(0, kk, (w * jd * r).sum(-1))
     return H, bp, Epd, C, bd

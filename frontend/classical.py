@@ -46,6 +46,10 @@ STATIC_REINIT_BASELINE = 0.05  # re-initialising after a loss while the camera s
 # boundaries, which stay forward-backward consistent but bias rotation (measured on the synthetic loop).
 OUTLIER_SCALE = 3.0
 OUTLIER_MIN_PX = 0.5
+NEIGHBOUR_DEPTH_K = 3  # a new patch starts at the median inverse depth of this many tracked neighbours,
+NEIGHBOUR_DEPTH_RADIUS = 40.0  # if the nearest lies within this many pixels (at 640 px width); else the median
+NEIGHBOUR_MAX_INVD = 5.0  # neighbours nearer than 1/this (half the BA's inverse-depth bound) are not used
+NEIGHBOUR_DEPTH_SPREAD = 4.0  # and the result stays within this factor of the neighbours' median
 INIT_PATCH_FACTOR = 3  # keyframes before initialisation get this many times more patches: the two-view
 #                        geometry rests on the tracks of the first keyframe alone
 
@@ -259,6 +263,7 @@ class ClassicalFrontend(WindowOutputs):
         self._track_backward(fid)
         for _ in range(self.cfg.update_iters):
             self._window_ba(iterations=self.cfg.ba_iters)
+        self._init_new_depths(fid)
         self._reject_outliers()
         self._keyframe_removal()
         return self._freeze_old()
@@ -310,6 +315,39 @@ class ClassicalFrontend(WindowOutputs):
         baseline = float(np.linalg.norm(inv_pose(self._extrapolated_pose(fl))[:3, 3]
                                         - inv_pose(self._extrapolated_pose(f0))[:3, 3]))
         return baseline if baseline > 1e-9 else self.reinit_depth * STATIC_REINIT_BASELINE
+
+    def _init_new_depths(self, fid: int) -> None:
+        """Inverse depth of the new keyframe's patches from the tracked patches seen around them in it.
+
+        A street view spans near road and far facades, so the window's median depth (DPVO's rule) is far
+        off for most new patches; while the view turns, new patches soon carry the scale, and starting them
+        at their neighbours' depth keeps it (measured on the synthetic turns)."""
+        g = self.graph
+        new = np.flatnonzero(g.p_host == fid)
+        seen = np.flatnonzero((g.e_frame == fid) & (g.e_w[:, 0] > 0))
+        if new.size == 0 or seen.size < NEIGHBOUR_DEPTH_K:
+            return
+        rows = g.rows(g.e_patch[seen])
+        hosts = g.p_host[rows]
+        inv_z = np.zeros(seen.size)
+        for h in np.unique(hosts):
+            m = hosts == h
+            _, z = project_patches(g.pose_cw[int(h)], g.pose_cw[fid], g.p_xy[rows[m]], g.p_invd[rows[m]], self.K)
+            inv_z[m] = np.where(z > 0, 1.0 / np.maximum(z, 1e-9), 0.0)
+        # neighbours whose depth is settled: hosted two keyframes back or more, and well inside the clamp
+        # (a depth BA pushed to the bound would spread to every new patch around it, frame after frame)
+        settled = np.isin(hosts, g.keyframes[:-2]) & (g.p_invd[rows] < NEIGHBOUR_MAX_INVD)
+        ok = (inv_z > 0) & settled
+        if ok.sum() < NEIGHBOUR_DEPTH_K:
+            return
+        median = float(np.median(inv_z[ok]))
+        # brute force: ~100 new patches against ~1000 observations
+        d2 = ((g.p_xy[new][:, None, :] - g.e_xy[seen][ok][None, :, :]) ** 2).sum(-1)
+        idx = np.argpartition(d2, NEIGHBOUR_DEPTH_K - 1, axis=1)[:, :NEIGHBOUR_DEPTH_K]
+        radius = NEIGHBOUR_DEPTH_RADIUS * max(self.image_size or (640, 192)) / 640.0
+        near = d2.min(axis=1) <= radius * radius
+        local = np.median(inv_z[ok][idx[near]], axis=1)
+        g.p_invd[new[near]] = np.clip(local, median / NEIGHBOUR_DEPTH_SPREAD, median * NEIGHBOUR_DEPTH_SPREAD)
 
     def _median_inverse_depth(self, frames: list[int]) -> float:
         g = self.graph
@@ -491,8 +529,18 @@ class ClassicalFrontend(WindowOutputs):
                                    torch.as_tensor(g.e_xy[sel], dtype=dt))
         err = r.numpy()
         err = np.where(valid.numpy() & np.isfinite(err), err, np.inf)
+        # the threshold is relative to the residuals of the same target keyframe: the newest poses are not
+        # converged yet (one BA pass each), and a window-wide median, set by the converged old edges,
+        # would end most tracks into them in a turn (measured: 393 of 634 edges of one frame at once)
+        target = g.e_frame[sel]
         finite = err[np.isfinite(err)]
-        threshold = max(OUTLIER_MIN_PX, OUTLIER_SCALE * float(np.median(finite))) if finite.size else OUTLIER_MIN_PX
+        floor = max(OUTLIER_MIN_PX, OUTLIER_SCALE * float(np.median(finite))) if finite.size else OUTLIER_MIN_PX
+        threshold = np.full(sel.size, floor)
+        for f in np.unique(target):
+            m = target == f
+            finite = err[m][np.isfinite(err[m])]
+            if finite.size:
+                threshold[m] = max(floor, OUTLIER_SCALE * float(np.median(finite)))
         bad = np.zeros(g.e_patch.size, bool)
         bad[sel] = ~(err < threshold)
         if bad.any():

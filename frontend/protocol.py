@@ -5,6 +5,7 @@ from typing import Protocol
 
 import numpy as np
 
+from dinovo_slam.health import HealthSample
 from dinovo_slam.types import FactorBatch, Frame
 
 
@@ -36,4 +37,9 @@ class Frontend(Protocol):
         ...
 
     def stats(self) -> dict[str, float]:
+        ...
+
+    def health_sample(self, min_weight: float) -> HealthSample | None:
+        """The health of the newest keyframe (dinovo_slam/health.py), once per tracked frame; None before
+        initialisation. Edges count as inliers from `min_weight` (the backend's) up."""
         ...

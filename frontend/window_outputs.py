@@ -1,6 +1,7 @@
 """The Frontend protocol's pose outputs for a frontend built on a PatchGraph (keyframe poses, the window,
 a pose for every frame through the relative poses of non-keyframes, corrections of the window), and DPVO's
-window upkeep both frontends share (keyframe removal, freezing the hosts that left the window).
+window upkeep both frontends share (keyframe removal, freezing the hosts that left the window), and the
+per-frame health sample of the window (dinovo_slam/health.py).
 
 A frontend using this mixin keeps `cfg` (its FrontendConfig), `graph` (a PatchGraph), `order` (every frame
 id, in order) and `nonkey` (frame id -> (reference frame, T_frame_cw @ T_ref_wc)) up to date.
@@ -12,12 +13,14 @@ from collections.abc import Callable
 import numpy as np
 
 from dinovo_slam.config import FrontendConfig
+from dinovo_slam.health import HealthSample
 from dinovo_slam.types import FactorBatch
 
 from .geometry_np import inv_pose
 from .patch_graph import PatchGraph
 
 MAX_CHAIN = 10_000  # longest chain of non-keyframe references followed (guards against a cycle)
+HEALTH_PARALLAX_KEYFRAMES = 3  # health parallax and rotation: newest keyframe against the one this many back
 
 
 class WindowOutputs:
@@ -25,6 +28,7 @@ class WindowOutputs:
     graph: PatchGraph
     order: list[int]
     nonkey: dict[int, tuple[int, np.ndarray]]
+    K: np.ndarray  # fx, fy, cx, cy of the graph's pixels
 
     def _all_poses_wc(self) -> dict[int, np.ndarray]:
         out = {f: inv_pose(T) for f, T in self.graph.retired_cw.items()}
@@ -93,3 +97,72 @@ class WindowOutputs:
         batch = g.freeze_hosts(hosts) if hosts else FactorBatch.empty()
         g.retire_unused(keep_last=self.cfg.removal_window)
         return batch
+
+    # --- health (dinovo_slam/health.py judges the samples) ----------------------------------------------
+    health_pixel_scale: float = 1.0  # image pixels per graph pixel (a frontend whose graph lives at a lower
+    #                                  resolution sets it, so parallax is reported in image pixels)
+
+    def health_sample(self, min_weight: float,
+                      parallax_keyframes: int = HEALTH_PARALLAX_KEYFRAMES) -> HealthSample | None:
+        """Health of the newest keyframe, without ground truth (dinovo_slam/health.py says what each number
+        means); None before initialisation. Remembers the patch depths for the next sample's depth ratio."""
+        g = self.graph
+        kf = g.keyframes
+        if not getattr(self, "initialized", False) or len(kf) < 2 or g.e_patch.size == 0:
+            return None
+        new, prev = kf[-1], kf[-2]
+        rows = g.rows(g.e_patch)
+        hosts = g.p_host[rows]
+        cross = hosts != g.e_frame  # an edge into its own host (the learned frontend has them) observes nothing
+        w = np.minimum(g.e_w[:, 0], g.e_w[:, 1])  # (faster than .min(axis=1) on an (E, 2) array)
+        strong = cross & (w >= min_weight) & (w > 0)  # what the backend inserts
+        n_edges = int(cross.sum())
+        seen = np.flatnonzero(strong & (g.e_frame == new))
+        # the seen patches in the newest camera: host pixel + inverse depth through T_new_host
+        T_new = g.pose_cw[new]
+        rel = np.stack([T_new @ inv_pose(g.pose_cw[f]) for f in kf])  # (F, 4, 4) host -> newest
+        fx, fy, cx, cy = self.K
+        r = rows[seen]
+        h_idx = np.searchsorted(np.asarray(kf), hosts[seen])  # keyframe ids grow: kf is sorted
+        P = np.stack([(g.p_xy[r, 0] - cx) / fx, (g.p_xy[r, 1] - cy) / fy, np.ones(r.size), g.p_invd[r]], axis=1)
+        X = np.einsum("nij,nj->ni", rel[h_idx], P)  # homogeneous (x, y, z, invd)
+        invd = np.maximum(g.p_invd[r], 1e-12)
+        X3 = X[:, :3] / invd[:, None]
+        front = X3[:, 2] > 1e-9
+        X3 = X3[front]
+        median_depth = float(np.median(X3[:, 2])) if X3.shape[0] else float("nan")
+        # normalised step: camera-centre step per frame over the scene depth (scale-invariant)
+        c_new, c_prev = inv_pose(T_new)[:3, 3], inv_pose(g.pose_cw[prev])[:3, 3]
+        step = float(np.linalg.norm(c_new - c_prev)) / max(1, new - prev)
+        normalised_step = step / median_depth if median_depth > 0 else float("nan")
+        # parallax to the keyframe `parallax_keyframes` back: full relative pose minus its rotation alone
+        old = kf[max(0, len(kf) - 1 - parallax_keyframes)]
+        T_on = g.pose_cw[old] @ inv_pose(T_new)
+        R, t = T_on[:3, :3], T_on[:3, 3]
+        Yr = X3 @ R.T
+        Y = Yr + t
+        ok = (Y[:, 2] > 1e-9) & (Yr[:, 2] > 1e-9)
+        if ok.any():
+            uv = np.stack([fx * Y[ok, 0] / Y[ok, 2], fy * Y[ok, 1] / Y[ok, 2]], axis=1)
+            uv_r = np.stack([fx * Yr[ok, 0] / Yr[ok, 2], fy * Yr[ok, 1] / Yr[ok, 2]], axis=1)
+            parallax = float(np.median(np.linalg.norm(uv - uv_r, axis=1))) * self.health_pixel_scale
+        else:
+            parallax = float("nan")
+        rotation = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+        # depth rescale: the depth of every patch hosted in the optimisation window (the depths that move)
+        # against the previous sample; the patches of the then newest keyframe are left out (their depth was
+        # a first guess)
+        prev_ids, prev_invd = getattr(self, "_health_depths", (np.zeros(0, np.int64), np.zeros(0)))
+        rescale = float("nan")
+        if prev_ids.size:
+            at = np.minimum(np.searchsorted(prev_ids, g.p_id), prev_ids.size - 1)
+            shared = prev_ids[at] == g.p_id
+            if shared.any():
+                rescale = float(np.median(prev_invd[at[shared]] / np.maximum(g.p_invd[shared], 1e-12)))
+        keep = np.isin(g.p_host, kf[-self.cfg.optimization_window:-1])
+        self._health_depths = (g.p_id[keep].copy(), g.p_invd[keep].copy())
+        return HealthSample(keyframe=int(new), tracked=int(seen.size), edges=n_edges,
+                            inlier_fraction=float(strong.sum() / n_edges) if n_edges else 0.0,
+                            step=step, normalised_step=normalised_step, median_depth=median_depth,
+                            depth_rescale=rescale, parallax_px=parallax, rotation_deg=rotation,
+                            span_frames=int(new - old))

@@ -22,3 +22,18 @@ def drive150(tmp_path_factory) -> Path:
 
     return render_world("driving_loop", tmp_path_factory.getbasetemp() / f"drive{DRIVE_FRAMES}-s0",
                         frames=DRIVE_FRAMES, seed=0)
+
+
+CITY_TURN_FRAMES, CITY_TURN_SEED = 160, 5
+CITY_TURN_SIZE = (640, 192)
+
+
+@pytest.fixture(scope="session")
+def city_turn160(tmp_path_factory) -> Path:
+    """A 160-frame city drive (seed 5, 640x192, ~134 m) with one left turn of 90 degrees at frames 33-72
+    (world.json layout.turns), rendered once per test session (~9 s). Tests read it; none may write into it."""
+    from dinovo_slam.synth import render_world
+
+    w, h = CITY_TURN_SIZE
+    return render_world("city", tmp_path_factory.getbasetemp() / f"city{CITY_TURN_FRAMES}-s{CITY_TURN_SEED}",
+                        frames=CITY_TURN_FRAMES, seed=CITY_TURN_SEED, width=w, height=h)

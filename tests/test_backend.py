@@ -12,6 +12,7 @@ from gtsam.symbol_shorthand import L, X
 
 from dinovo_slam.backend import BackendError, IsamBackend
 from dinovo_slam.backend import factors as F
+from dinovo_slam.backend import isam_backend
 from dinovo_slam.backend.simulate import simulate_handover
 from dinovo_slam.config import BackendConfig
 from dinovo_slam.types import FactorBatch
@@ -397,6 +398,7 @@ def test_frame_without_guess_is_refused_and_nothing_changes(exact_sim):
 def test_indeterminate_update_is_recovered_and_recorded(monkeypatch):
     # a prior too weak to condition a landmark without parallax makes GTSAM throw for real
     monkeypatch.setattr(F, "LANDMARK_PRIOR_PIXELS", 1e6)
+    monkeypatch.setattr(isam_backend, "FAR_DEPTH_RATIO", float("inf"))  # let the far landmark in
     sim = simulate_handover(8, 10, 5, seed=7)
     be = IsamBackend(BackendConfig(), sim.intrinsics)
     for b in sim.batches[:3]:
@@ -426,6 +428,27 @@ def test_indeterminate_update_is_recovered_and_recorded(monkeypatch):
     for b in sim.batches[4:]:  # and the backend carries on
         be.add(b)
     assert be.stats()["failures"] == 1 and be.frame_ids() == sim.frame_ids
+
+
+def test_a_landmark_near_infinity_is_not_inserted():
+    # a point 1e5 away (sky, the clamp of the frontend's depth) constrains no translation and made iSAM2 throw
+    # (whole batches lost on the city world): it is left out and counted, the rest of the batch goes in
+    sim = simulate_handover(8, 10, 5, seed=7)
+    be = IsamBackend(BackendConfig(), sim.intrinsics)
+    for b in sim.batches[:3]:
+        be.add(b)
+    K, depth, pid = sim.intrinsics, 1e5, 5555
+    b = sim.batches[3]
+    far = FactorBatch(np.r_[b.host, 1, 1], np.r_[b.patch_ids, pid, pid], np.r_[b.target_frame, 2, 3],
+                      np.r_[b.target_xy, [[300.0, 200.0], [300.0, 200.0]]], np.r_[b.weight, np.ones((2, 2))],
+                      np.r_[b.new_patch_ids, pid], np.r_[b.new_patch_host, 1], np.r_[b.new_patch_xy, [[300.0, 200.0]]],
+                      np.r_[b.new_patch_inv_depth, 1 / depth], np.r_[b.new_patch_rgb, np.zeros((1, 3), np.uint8)],
+                      b.pose_guesses_wc)
+    be.add(far)
+    st = be.stats()
+    assert st["patches_far"] == 1 and st["failures"] == 0
+    assert pid not in be.landmark_ids()
+    assert set(int(p) for p in b.new_patch_ids) <= set(be.landmark_ids()) | set(be._p_pending)
 
 
 def test_malformed_batches_are_refused(exact_sim):

@@ -48,5 +48,7 @@ def test_loop_closure_on_the_synthetic_drive(drive: Path, tmp_path: Path) -> Non
         assert overlap(gt[l["frame_i"]], gt[l["frame_j"]]), l
     assert {"frame_i", "frame_j", "inliers", "correction_m", "correction_deg"} <= set(classical[0])
     assert (ours.run_dir / "map.ply").stat().st_size > 1000
+    # the baseline: the same run without loop closure; the loops must at least halve its error
+    # (measured: 0.145 m vs 0.404 m, 0.36 of it; the constant-velocity line: 13.7 m)
     base = run(drive, tmp_path / "base", "kitti")
-    assert m["ate_rmse_m"] < base.metrics["ate_rmse_m"]
+    assert m["ate_rmse_m"] <= 0.5 * base.metrics["ate_rmse_m"], (m["ate_rmse_m"], base.metrics["ate_rmse_m"])

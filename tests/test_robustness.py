@@ -20,7 +20,7 @@ import pytest
 
 from dinovo_slam import run_folder
 from dinovo_slam.config import load_config
-from dinovo_slam.evaluation import evaluate
+from dinovo_slam.evaluation import constant_velocity_ate, evaluate
 from dinovo_slam.pipeline import Pipeline
 from dinovo_slam.trajectory import Trajectory, read_trajectory
 
@@ -70,6 +70,17 @@ def gt_trajectory(seq: Path, n: int) -> Trajectory:
     return Trajectory(times, poses)
 
 
+def constant_velocity_baseline(traj: Trajectory, gt: Trajectory) -> float:
+    """ATE of the constant-velocity line on the ground truth of the frames `traj` holds."""
+    idx = np.abs(gt.timestamps[:, None] - traj.timestamps[None, :]).argmin(axis=0)
+    assert np.abs(gt.timestamps[idx] - traj.timestamps).max() < 1e-3
+    return constant_velocity_ate(gt.positions[idx], gt.timestamps[idx])
+
+
+def segment(traj: Trajectory, a: int, b: int) -> Trajectory:
+    return Trajectory(traj.timestamps[a:b], traj.poses[a:b])
+
+
 # --- bad frames ----------------------------------------------------------------------------------------------
 def test_corrupt_and_missing_frames_are_skipped_with_a_warning_naming_them(drive, tmp_path):
     seq = copy_sequence(drive, tmp_path / "seq", frames=45)
@@ -85,7 +96,8 @@ def test_corrupt_and_missing_frames_are_skipped_with_a_warning_naming_them(drive
     assert "skipping frame 35" in log_text and "000035.png" in log_text
     traj = read_trajectory(result.run_dir / "trajectory_tum.txt")
     assert len(traj) == 43
-    assert m["ate_rmse_m"] <= 0.02 * m["path_length_m"]
+    cv = constant_velocity_baseline(traj, gt_trajectory(seq, 45))  # ~8.5 % of the path
+    assert m["ate_rmse_m"] <= min(0.02 * m["path_length_m"], 0.5 * cv), (m["ate_rmse_m"], m["path_length_m"], cv)
 
 
 # --- too little texture or motion ----------------------------------------------------------------------------
@@ -115,35 +127,60 @@ def test_static_camera_does_not_invent_motion(drive, tmp_path):
     assert np.ptp(read_trajectory(result.run_dir / "trajectory_tum.txt").positions, axis=0).max() == 0.0
 
 
-def test_tracking_loss_is_reported_and_the_system_reinitialises(drive, tmp_path):
-    """Frames 40-42 blanked and 43-45 pure noise: tracking is lost, reported, and a new map starts; the
-    frames after it are tracked about as well as before."""
-    n, lost = 90, range(40, 46)
-    seq = copy_sequence(drive, tmp_path / "seq", frames=n)
+LOSS_FRAMES, LOST = 90, range(40, 46)
+
+
+@pytest.fixture(scope="module")
+def tracking_loss(drive, tmp_path_factory):
+    """Frames 40-42 blanked and 43-45 pure noise: (run result, trajectory, ground truth)."""
+    base = tmp_path_factory.mktemp("tracking_loss")
+    seq = copy_sequence(drive, base / "seq", frames=LOSS_FRAMES)
     shape = cv2.imread(str(seq / "image_2" / "000000.png")).shape
     rng = np.random.default_rng(1)
-    for k in lost:
+    for k in LOST:
         replace_frame(seq, k, np.zeros(shape, np.uint8) if k < 43 else rng.integers(0, 256, shape, dtype=np.uint8))
-    result = run(seq, tmp_path / "out")
+    result = run(seq, base / "out")
+    return result, read_trajectory(result.run_dir / "trajectory_tum.txt"), gt_trajectory(seq, LOSS_FRAMES)
+
+
+def test_tracking_loss_is_reported_and_the_system_reinitialises(tracking_loss):
+    """Tracking is lost, reported, and a new map starts (initialised at frame 54 from 47..54); the map
+    before the loss is tracked well, the new map keeps its scale. Bounds: half the constant-velocity line's
+    ATE on the same frames (measured: frames 0-40 0.053 m vs 2.215 m; whole run 2.01 m vs 8.60 m)."""
+    result, traj, gt = tracking_loss
     m = result.metrics
+    n = LOSS_FRAMES
     assert m["status"] == "ok" and m["frames"] == n and m["initialized"]
     tl = m["tracking_lost"]
-    assert tl["count"] >= 3 and set(tl["frames"]) <= set(lost) and tl["frames"][:3] == [40, 41, 42]
+    assert tl["count"] >= 3 and set(tl["frames"]) <= set(LOST) and tl["frames"][:3] == [40, 41, 42]
     assert tl["reinitialisations"] == 1
     assert "re-initialising" in (result.run_dir / "log.txt").read_text()
-    traj = read_trajectory(result.run_dir / "trajectory_tum.txt")
     assert len(traj) == n and np.isfinite(traj.poses).all()
-    gt = gt_trajectory(seq, n)
-    # each map segment on its own is tracked to within 2% of its path (an undisturbed run: < 1%)
-    for a, b in ((0, 40), (60, n)):
-        seg = evaluate(Trajectory(traj.timestamps[a:b], traj.poses[a:b]), Trajectory(gt.timestamps[a:b], gt.poses[a:b]))
-        assert seg.ate_rmse_m <= 0.02 * seg.path_length_m, (a, b, seg.ate_rmse_m, seg.path_length_m)
-    # and the new map continues the old one's scale (taken from the motion before the loss)
-    s1 = evaluate(Trajectory(traj.timestamps[:40], traj.poses[:40]), Trajectory(gt.timestamps[:40], gt.poses[:40])).scale
-    s2 = evaluate(Trajectory(traj.timestamps[60:], traj.poses[60:]), Trajectory(gt.timestamps[60:], gt.poses[60:])).scale
+    # the map before the loss on its own
+    a, b = 0, 40
+    seg = evaluate(segment(traj, a, b), segment(gt, a, b))
+    cv = constant_velocity_ate(gt.positions[a:b], gt.timestamps[a:b])
+    assert seg.ate_rmse_m <= 0.5 * cv, (a, b, seg.ate_rmse_m, cv)
+    # the new map continues the old one's scale (taken from the motion before the loss)
+    s1 = seg.scale
+    s2 = evaluate(segment(traj, 60, n), segment(gt, 60, n)).scale
     assert 0.7 < s2 / s1 < 1.4, (s1, s2)
-    # the whole run: within 5% of the path (the lost frames themselves are extrapolated)
-    assert m["ate_rmse_m"] <= 0.05 * m["path_length_m"], (m["ate_rmse_m"], m["path_length_m"])
+    # the whole run (the lost frames themselves are extrapolated)
+    cv = constant_velocity_ate(gt.positions, gt.timestamps)
+    assert m["ate_rmse_m"] <= 0.5 * cv, (m["ate_rmse_m"], m["path_length_m"], cv)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured: the re-initialised map scores ATE 0.411 m (1.78 % of 23.1 m) on frames 60-90, 2.5x the "
+    "constant-velocity line's 0.161 m (0.70 %); the undisturbed run scores 0.028 m there. Per-frame step "
+    "ratios show a ~9 % scale jump near frame 78 in the new map"))
+def test_the_reinitialised_map_beats_half_the_constant_velocity_line(tracking_loss):
+    _, traj, gt = tracking_loss
+    a, b = 60, LOSS_FRAMES
+    seg = evaluate(segment(traj, a, b), segment(gt, a, b))
+    cv = constant_velocity_ate(gt.positions[a:b], gt.timestamps[a:b])
+    assert seg.ate_rmse_m <= 0.5 * cv, (
+        f"frames {a}-{b}: ATE {seg.ate_rmse_m:.3f} m; constant-velocity line {cv:.3f} m (bound: half of it)")
 
 
 # --- NaN / inf at the boundary -------------------------------------------------------------------------------
