@@ -45,10 +45,13 @@ def relative_pose(prev: tuple, cur: tuple, K: np.ndarray, matcher: cv2.Descripto
         return None
     p0 = np.float64([kp0[m.queryIdx].pt for m in matches])
     p1 = np.float64([kp1[m.trainIdx].pt for m in matches])
-    E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
-    if E is None or E.shape != (3, 3):
+    try:
+        E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+        if E is None or E.shape != (3, 3):
+            return None
+        inliers, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=mask)
+    except cv2.error:  # a degenerate sample (the five-point solver's polynomial): no pose for this pair
         return None
-    inliers, R, t, _ = cv2.recoverPose(E, p0, p1, K, mask=mask)
     if inliers < MIN_INLIERS:
         return None
     T = np.eye(4)

@@ -460,6 +460,11 @@ class ClassicalFrontend(WindowOutputs):
         involved = e_valid & (np.isin(g.e_frame, list(free_set)) | np.isin(hosts, list(free_set)))
         if not involved.any():
             return
+        # every edge of a patch that touches a free keyframe, also those between two fixed keyframes (DPVO
+        # keeps them active): they pin the depths of the old patches, through which the fixed part of the
+        # window holds the scale of the free part. Without them the old patches' depths were free too, and
+        # the scale slid (measured: city seed 101 1.69 -> 0.59 m, KITTI 06 0.040 -> 0.020 m)
+        involved = e_valid & np.isin(rows, rows[involved])
         patch_rows, kk = np.unique(rows[involved], return_inverse=True)
         ii = np.array([index[h] for h in hosts[involved]])
         jj = np.array([index[f] for f in g.e_frame[involved]])
