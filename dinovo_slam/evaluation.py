@@ -188,15 +188,12 @@ def apply_sim3(traj: Trajectory, sim3: np.ndarray) -> Trajectory:
     return Trajectory(traj.timestamps.copy(), poses, traj.has_timestamps, traj.source)
 
 
-def constant_velocity_ate(gt_positions: np.ndarray, timestamps: np.ndarray | None = None) -> float:
-    """ATE RMSE (Sim(3) aligned) of the trivial baseline: a straight line at constant velocity.
-
-    The baseline trajectory is p_k = (t_k - t_0) v (p_k = k v without timestamps) for any v != 0. After the
-    Sim(3) alignment of `evaluate` (best s R, t in the least-squares sense) direction and speed of v do not
-    matter: s R v ranges over every vector, so the aligned line is the least-squares straight-line fit of
-    the ground truth against time, and the ATE is the RMSE of that fit's residuals. It is computed in
-    closed form because evo's Umeyama refuses collinear points (degenerate covariance). Use it as the floor
-    a method must beat: any estimate no better than this has recovered nothing of the path's shape.
+def constant_velocity_line(gt_positions: np.ndarray, timestamps: np.ndarray | None = None) -> np.ndarray:
+    """The trivial baseline, a straight line at constant velocity, after the Sim(3) alignment of `evaluate`:
+    p_k = (t_k - t_0) v (p_k = k v without timestamps) for any v != 0. Direction and speed of v do not
+    matter (s R v ranges over every vector), so the aligned line is the least-squares straight-line fit of the
+    ground truth against time. It is computed in closed form because evo's Umeyama refuses collinear points
+    (degenerate covariance). Returns the aligned line's positions, (N, 3).
 
     gt_positions: (N, 3) ground-truth positions (metres), N >= 3; timestamps: (N,) seconds or None.
     """
@@ -215,9 +212,15 @@ def constant_velocity_ate(gt_positions: np.ndarray, timestamps: np.ndarray | Non
     denom = float(tc @ tc)
     if denom <= 0.0:
         raise TrajectoryError("all timestamps are equal: a constant-velocity baseline needs elapsed time")
-    pc = p - p.mean(axis=0)
-    w = (tc @ pc) / denom  # aligned velocity s R v, (3,)
-    resid = pc - np.outer(tc, w)
+    mean = p.mean(axis=0)
+    w = (tc @ (p - mean)) / denom  # aligned velocity s R v, (3,)
+    return mean + np.outer(tc, w)
+
+
+def constant_velocity_ate(gt_positions: np.ndarray, timestamps: np.ndarray | None = None) -> float:
+    """ATE RMSE (Sim(3) aligned) of the constant-velocity straight line (`constant_velocity_line`): the floor a
+    method must beat; an estimate no better than this has recovered nothing of the path's shape."""
+    resid = np.asarray(gt_positions, np.float64) - constant_velocity_line(gt_positions, timestamps)
     return float(np.sqrt(np.mean(np.sum(resid * resid, axis=1))))
 
 
@@ -306,6 +309,7 @@ __all__ = [
     "apply_sim3",
     "associate",
     "constant_velocity_ate",
+    "constant_velocity_line",
     "eval_command",
     "evaluate",
     "umeyama_alignment",

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 
 from dinovo_slam.config import load_config
-from dinovo_slam.evaluation import constant_velocity_ate, evaluate
+from dinovo_slam.evaluation import constant_velocity_ate, constant_velocity_line, evaluate
 from dinovo_slam.pipeline import Pipeline
-from dinovo_slam.trajectory import Trajectory, read_trajectory
+from dinovo_slam.trajectory import Trajectory, read_kitti, read_trajectory
 
 DRIFT_WINDOW = 50  # frames (~45 m at the city's ~9 m/s)
 MAX_STEP_RATIO_DEV = 0.15  # estimated / true path length over a window, after one Sim(3) alignment
@@ -31,18 +31,7 @@ MAX_TURN_ERR_DEG = 3.0
 
 
 def ground_truth(seq: Path) -> Trajectory:
-    rows = np.loadtxt(seq.parents[1] / "poses" / "00.txt")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :] = rows.reshape(-1, 3, 4)
-    return Trajectory(np.loadtxt(seq / "times.txt")[: len(rows)], poses)
-
-
-def constant_velocity_line(gt_positions: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
-    """The Sim(3)-aligned constant-velocity line: the least-squares straight-line fit of the ground truth
-    against time (the trajectory whose ATE `constant_velocity_ate` returns)."""
-    tc = timestamps - timestamps.mean()
-    pc = gt_positions - gt_positions.mean(axis=0)
-    return gt_positions.mean(axis=0) + np.outer(tc, (tc @ pc) / (tc @ tc))
+    return read_kitti(seq.parents[1] / "poses" / "00.txt", seq / "times.txt")
 
 
 def window_step_ratios(positions: np.ndarray, gt_positions: np.ndarray, window: int) -> np.ndarray:
