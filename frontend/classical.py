@@ -50,6 +50,9 @@ NEIGHBOUR_DEPTH_K = 3  # a new patch starts at the median inverse depth of this 
 NEIGHBOUR_DEPTH_RADIUS = 40.0  # if the nearest lies within this many pixels (at 640 px width); else the median
 NEIGHBOUR_MAX_INVD = 5.0  # neighbours nearer than 1/this (half the BA's inverse-depth bound) are not used
 NEIGHBOUR_DEPTH_SPREAD = 4.0  # and the result stays within this factor of the neighbours' median
+PNP_PRESOLVE = True  # the new keyframe's pose from its settled tracked patches (PnP RANSAC) before window BA
+PNP_PX = 2.0  # PnP RANSAC inlier threshold (at 640 px width)
+PNP_MIN_INLIERS = 20
 INIT_PATCH_FACTOR = 3  # keyframes before initialisation get this many times more patches: the two-view
 #                        geometry rests on the tracks of the first keyframe alone
 
@@ -259,6 +262,8 @@ class ClassicalFrontend(WindowOutputs):
         self._end_lost_tracks(ids, res)
         self._commit_tracks(ids, res, fid)
         invd = self._median_inverse_depth(kf[-3:])
+        if PNP_PRESOLVE:
+            guess = self._pnp_pose(fid, guess)
         self._start_keyframe(fid, guess, rgb, gray, invd)
         self._track_backward(fid)
         for _ in range(self.cfg.update_iters):
@@ -348,6 +353,45 @@ class ClassicalFrontend(WindowOutputs):
         near = d2.min(axis=1) <= radius * radius
         local = np.median(inv_z[ok][idx[near]], axis=1)
         g.p_invd[new[near]] = np.clip(local, median / NEIGHBOUR_DEPTH_SPREAD, median * NEIGHBOUR_DEPTH_SPREAD)
+
+    def _pnp_pose(self, fid: int, guess_cw: np.ndarray) -> np.ndarray:
+        """T_cw of frame `fid` from the map: PnP RANSAC on its observations of patches hosted two keyframes
+        back or more (their depths are settled), started at the motion-model guess (ORB-SLAM tracks the
+        local map this way). Window BA alone, started at the motion model, slid the newest pose sideways at
+        the onset of turns (translation 90 degrees off with sub-pixel tracks) and the scale followed."""
+        g = self.graph
+        sel = np.flatnonzero((g.e_frame == fid) & (g.e_w[:, 0] > 0))
+        if sel.size < PNP_MIN_INLIERS:
+            return guess_cw
+        rows = g.rows(g.e_patch[sel])
+        hosts = g.p_host[rows]
+        settled = np.isin(hosts, g.keyframes[:-1]) & (g.p_invd[rows] > 0)
+        if settled.sum() < PNP_MIN_INLIERS:
+            return guess_cw
+        sel, rows, hosts = sel[settled], rows[settled], hosts[settled]
+        X = np.zeros((sel.size, 3))
+        fx, fy, cx, cy = self.K
+        for h in np.unique(hosts):
+            m = hosts == h
+            xy, d = g.p_xy[rows[m]], g.p_invd[rows[m]]
+            Pc = np.stack([(xy[:, 0] - cx) / fx / d, (xy[:, 1] - cy) / fy / d, 1.0 / d], axis=1)
+            T = inv_pose(g.pose_cw[int(h)])
+            X[m] = Pc @ T[:3, :3].T + T[:3, 3]
+        Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+        rvec, _ = cv2.Rodrigues(guess_cw[:3, :3])
+        tvec = guess_cw[:3, 3].reshape(3, 1).copy()
+        thr = PNP_PX * max(self.image_size or (640, 192)) / 640.0
+        try:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(X, g.e_xy[sel], Kmat, None, rvec=rvec.copy(), tvec=tvec,
+                                                     useExtrinsicGuess=True, iterationsCount=100,
+                                                     reprojectionError=thr, confidence=0.999)
+        except cv2.error:
+            return guess_cw
+        if not ok or inl is None or len(inl) < PNP_MIN_INLIERS:
+            return guess_cw
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        return pose
 
     def _median_inverse_depth(self, frames: list[int]) -> float:
         g = self.graph
