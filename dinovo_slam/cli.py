@@ -127,6 +127,37 @@ def export(
     typer.echo(json.dumps(res.summary(), indent=2))
 
 
+@app.command("eval-map")
+def eval_map(
+    run_dir: Annotated[Path, typer.Argument(help="a run folder (or its OUT/latest link) of a run on a synthetic world")],
+    world_dir: Annotated[Path, typer.Argument(help="the world's folder (`dinovo synth WORLD OUT_DIR`: OUT_DIR, holding "
+                                                   "world.json)")],
+    map_file: Annotated[Optional[Path], typer.Option("--map", help="evaluate this PLY (e.g. RUN_DIR/export/map.ply) "
+                                                                   "instead of the run's map")] = None,
+    map_frame: Annotated[str, typer.Option("--map-frame", help="estimate (the run's frame: aligned by the "
+                                                               "trajectory's Sim(3)) | world")] = "estimate",
+    max_range: Annotated[float, typer.Option("--max-range", min=1.0, help="completeness: visible surface up to "
+                                                                          "this far from a camera (m)")] = 40.0,
+    json_out: Annotated[bool, typer.Option("--json", help="print the figures as JSON")] = False,
+    no_write: Annotated[bool, typer.Option("--no-write", help="leave metrics.json and the PNG alone")] = False,
+) -> None:
+    """A run's map against its synthetic world's exact geometry (accuracy, completeness, consistency).
+
+    The map is aligned by the trajectory's Sim(3) (the ATE's); printed: the distance of its points to the
+    surface (median, p90, mean, within 0.1/0.2/0.5 m), the share of the visible surface within 0.5 m of a
+    point, and on revisits the gap between the two passes' points. Merged into RUN_DIR/metrics.json
+    (map_accuracy; --map files under map_accuracy_files), with a PNG coloured by error (map_error.png).
+    Definitions: dinovo_slam/map_accuracy.py."""
+    from .map_accuracy import run_and_record, summary_table
+
+    if map_frame not in ("estimate", "world"):
+        raise DinovoError(f"--map-frame must be estimate or world, not {map_frame!r}")
+    _setup_logging(False)
+    acc = run_and_record(run_dir, world_dir, map_file, map_frame, max_range,  # type: ignore[arg-type]
+                         write=not no_write, plot=not no_write)
+    typer.echo(json.dumps(acc.figures, indent=2) if json_out else summary_table(acc.figures))
+
+
 @app.command()
 def synth(
     world: Annotated[str, typer.Argument(help="driving_loop | indoor_sweep | aliasing | city")],

@@ -127,6 +127,9 @@ class OutputConfig(Section):
     dir: str | None = Field(None, description="default: runs/<sequence name>")
     save_map: bool = True
     save_plot: bool = True
+    map_accuracy: bool = Field(True, description="runs on a synthetic world (world.json in or above the data "
+                                                 "folder): the map against the world's geometry, in metrics.json "
+                                                 "(map_accuracy) and map_error.png; dinovo eval-map computes it")
     viewer: bool = Field(False, description="live view with rerun (the optional extra dinovo-slam[viewer])")
     viewer_save: str | None = Field(None, description="with viewer on: write the view to this .rrd file "
                                                       "instead of spawning the rerun viewer (headless use)")

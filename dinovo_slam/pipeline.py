@@ -260,6 +260,7 @@ class Pipeline:
             self._report_loops(metrics)
             if self.cfg.output.save_map:
                 self._write_map()
+                self._map_accuracy(metrics)
         except Exception as exc:  # noqa: BLE001 - metrics.json must still be written
             log.exception("writing outputs failed")
             metrics["output_error"] = f"{type(exc).__name__}: {exc}"
@@ -317,6 +318,29 @@ class Pipeline:
         if self.image_size is not None:  # map.npz: what `dinovo export` builds its files from
             save_map(self.run_dir / MAP_FILE, build_map(est, self.sequence.intrinsics, self.image_size,
                                                         self.observations))
+
+    def _map_accuracy(self, metrics: dict[str, Any]) -> None:
+        """On a synthetic world, the map against its exact geometry (dinovo_slam/map_accuracy.py); a step
+        that fails costs this figure only (a warning), never the run."""
+        from .map_accuracy import find_world_dir, run_and_record
+
+        world = find_world_dir(self.data)
+        if (not self.cfg.output.map_accuracy or world is None or self.status != "ok"
+                or not (self.run_dir / "map.npz").is_file()):
+            return
+        try:
+            acc = run_and_record(self.run_dir, world, write=False, plot=self.cfg.output.save_plot)
+        except KeyboardInterrupt:  # the run itself is complete: its files are still written
+            log.warning("interrupted: map accuracy skipped")
+            self.status = metrics["status"] = "interrupted"
+            return
+        except Exception as exc:  # noqa: BLE001 - a diagnostic
+            log.warning("map accuracy against %s not computed: %s: %s", world, type(exc).__name__, exc)
+            return
+        metrics["map_accuracy"] = f = acc.figures
+        if f["points"]:
+            log.info("map accuracy: %d points, median %.3f m, p90 %.3f m, %.0f%% within 0.5 m of the surface",
+                     f["points"], f["median_m"], f["p90_m"], 100.0 * f["fraction_within_m"]["0.5"])
 
     # --- health record: degenerate stretches named without ground truth (dinovo_slam/health.py) -------
     def _start_health(self) -> None:

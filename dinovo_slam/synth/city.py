@@ -22,7 +22,7 @@ from .city_route import (LANE_OFFSET_M, MODES, START_BEFORE_NODE_M, STREET_HALF_
                          drive_nodes, find_revisits, frame_poses, lane_path, loops_closed, make_grid,
                          speed_profile, tour_nodes, tour_ok, vibration, weave)
 from .scene import MAX_DEPTH_M, Material, SceneBuilder
-from .textures import standard_bank
+from .textures import TextureBank, standard_bank
 from .worlds import SynthWorld, _car, _facade_materials, _furniture, _roof, _row, _rng, _Street
 
 SIDEWALK_M = 3.0  # kerb to building fronts
@@ -475,9 +475,9 @@ def _segment_marks(a: float, b: float, rect) -> list[tuple[float, float, float, 
     return out
 
 
-def _build_city(plan: CityPlan, seed: int) -> SceneBuilder:
+def _build_city(plan: CityPlan, seed: int, bank: TextureBank | None = None) -> SceneBuilder:
     rng = _rng(seed, "city", 7)
-    sb = SceneBuilder(standard_bank(seed))
+    sb = SceneBuilder(standard_bank(seed) if bank is None else bank)
     mats = _facade_materials(rng)
     blocks = _blocks(plan, rng)
     _roads(sb, plan, blocks, rng)
@@ -596,4 +596,4 @@ def build_city(frames: int, seed: int, width: int, height: int, intrinsics: Intr
     ends_at_start = frames > 1 and np.linalg.norm(poses_wc[-1, :3, 3]) < 1.0 and \
         poses_wc[-1, :3, 2] @ poses_wc[0, :3, 2] > np.cos(np.radians(10.0))
     return CityWorld("city", seed, frames, width, height, intrinsics, poses_wc, T_wm, fps, bool(ends_at_start),
-                     plan, lambda: _build_city(plan, seed))
+                     plan, lambda bank=None: _build_city(plan, seed, bank))

@@ -40,10 +40,20 @@ _TINT = slice(17, 20)
 _FACE_COLS = 20
 
 
+class _NoTextures:
+    """A stand-in texture bank for building geometry only: every material gets tile 0, nothing is drawn."""
+
+    def index(self, name: str) -> int:
+        return 0
+
+
+GEOMETRY_ONLY = _NoTextures()  # pass to a world's builder for its faces without generating textures
+
+
 class SceneBuilder:
     """Collects textured planar faces (quads, boxes, triangle strips) in a map frame."""
 
-    def __init__(self, bank: TextureBank) -> None:
+    def __init__(self, bank: "TextureBank | _NoTextures") -> None:
         self.bank = bank
         self._verts: list[np.ndarray] = []
         self._tris: list[np.ndarray] = []
@@ -130,6 +140,13 @@ class SceneBuilder:
             self.quad(corners[0] + up, corners[1] - corners[0], corners[3] - corners[0], top, landmark)
         if record:
             self.boxes.append({"center": [cx, cy], "z0": z0, "size": [lx, ly, h], "yaw": float(yaw)})
+
+    def geometry(self, T_wm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (world frame) and the static triangles only (what stays in place), without a Scene."""
+        R, t = T_wm[:3, :3], T_wm[:3, 3]
+        verts = np.concatenate(self._verts) @ R.T + t
+        tris = np.concatenate(self._tris)
+        return verts, tris[:self._dynamic_from] if self._dynamic_from is not None else tris
 
     def build(self, T_wm: np.ndarray, sky: "SkyModel") -> "Scene":
         """Freeze into a renderable scene, moving everything from the map frame into the world frame."""

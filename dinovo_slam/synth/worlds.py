@@ -14,8 +14,8 @@ import numpy as np
 
 from ..types import Intrinsics
 from .paths import (DrivePlan, Route, drive_poses, path_length, rounded_rect_route, sweep_poses)
-from .scene import Material, Scene, SceneBuilder, SkyModel
-from .textures import standard_bank
+from .scene import GEOMETRY_ONLY, Material, Scene, SceneBuilder, SkyModel
+from .textures import TextureBank, standard_bank
 
 WORLDS: tuple[str, ...] = ("driving_loop", "indoor_sweep", "aliasing", "city")
 ROUTES: tuple[str, ...] = ("auto", "drive", "tour")  # the city's route modes (city_route.py)
@@ -328,9 +328,9 @@ def _ground_and_road(sb: SceneBuilder, st: _Street, plan: StreetPlan, rng) -> No
                 paint, landmark=False)
 
 
-def _build_street(plan: StreetPlan, seed: int, world: str) -> SceneBuilder:
+def _build_street(plan: StreetPlan, seed: int, world: str, bank: TextureBank | None = None) -> SceneBuilder:
     rng = _rng(seed, world, 2)
-    sb = SceneBuilder(standard_bank(seed))
+    sb = SceneBuilder(standard_bank(seed) if bank is None else bank)
     st = _Street(sb, plan.sides, plan.route.points)
     mats = _facade_materials(rng)
     _ground_and_road(sb, st, plan, rng)
@@ -399,9 +399,9 @@ def _shift(spec: _BoxSpec, da: float) -> _BoxSpec:
 
 # -------------------------------------------------------------------------------------- room builder
 
-def _build_room(plan: RoomPlan, seed: int) -> SceneBuilder:
+def _build_room(plan: RoomPlan, seed: int, bank: TextureBank | None = None) -> SceneBuilder:
     rng = _rng(seed, "indoor_sweep", 2)
-    sb = SceneBuilder(standard_bank(seed))
+    sb = SceneBuilder(standard_bank(seed) if bank is None else bank)
     lx, ly, lz = plan.size
     hx, hy = lx / 2, ly / 2
     wall_opts = ("wallpaper0", "wallpaper1", "bricks0", "bricks2", "photo_brick", "stone", "fbm1", "fbm3")
@@ -522,7 +522,8 @@ class SynthWorld:
     fps: float
     is_loop: bool
     plan: object
-    _builder: Callable[[], SceneBuilder] = field(repr=False, default=None)  # type: ignore[assignment]
+    # builds the scene's faces; given a bank, with it instead of the world's textures (GEOMETRY_ONLY)
+    _builder: Callable[..., SceneBuilder] = field(repr=False, default=None)  # type: ignore[assignment]
     _scene: Scene | None = field(repr=False, default=None)
     grey_camera: ClassVar[bool] = False  # the writer adds image_0 (8-bit grey) to image_2
 
@@ -539,6 +540,15 @@ class SynthWorld:
                                                                                         (0.35, -0.45, 0.82))
             self._scene = self._builder().build(self.T_wm, SkyModel(sun=sun_m))
         return self._scene
+
+    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """The static surface in the world frame: vertices (V, 3) and triangles (T, 3). Moving geometry (the
+        city's driving cars) is left out. Built without textures when the scene is not built yet (the
+        faces and their order do not depend on the texture bank), so it costs a fraction of `scene`."""
+        if self._scene is not None:
+            s = self._scene
+            return s.vertices, s.triangles[:s.static_triangles]
+        return self._builder(GEOMETRY_ONLY).geometry(self.T_wm)
 
     @property
     def path_length_m(self) -> float:
@@ -644,8 +654,8 @@ def build_world(world: str, frames: int | None = None, seed: int = 0, width: int
     poses_wc[0] = np.eye(4)
     if d.loop and frames > 1:
         poses_wc[-1] = poses_wc[0]
-    builder = (lambda: _build_room(plan, seed)) if world == "indoor_sweep" else (
-        lambda: _build_street(plan, seed, world))
+    builder = (lambda bank=None: _build_room(plan, seed, bank)) if world == "indoor_sweep" else (
+        lambda bank=None: _build_street(plan, seed, world, bank))
     return SynthWorld(world, int(seed), frames, w, h, world_intrinsics(world, w, h), poses_wc, T_wm, d.fps,
                       d.loop and frames > 1, plan, builder)
 
