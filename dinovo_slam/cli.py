@@ -168,19 +168,23 @@ def synth(
                                                                "world's own; city: KITTI's 1241x376)")] = None,
     route: Annotated[str, typer.Option("--route", help="city only: auto (a tour from 3000 frames, else a "
                                                        "drive) | drive | tour")] = "auto",
+    clip: Annotated[Optional[str], typer.Option("--clip", help="FIRST:COUNT: only these frames of the route "
+                                                               "(e.g. one turn of a long drive)")] = None,
 ) -> None:
     """Render a synthetic world with ground-truth poses and depth."""
     from .progress import ProgressCallback
     from .synth import parse_size, render_world
+    from .synth.writer import parse_clip
 
     try:
         width, height = parse_size(size) if size is not None else (None, None)
+        frame_clip = parse_clip(clip) if clip is not None else None
     except ValueError as exc:
-        raise DinovoError(f"--size: {exc}") from None
+        raise DinovoError(f"--size/--clip: {exc}") from None
     bar = ProgressCallback(f"rendering {world}")
     try:
         seq = render_world(world, out_dir, frames=frames, seed=seed, width=width, height=height, progress=bar,
-                           route=route)
+                           route=route, clip=frame_clip)
     except ValueError as exc:
         raise DinovoError(str(exc)) from None
     finally:

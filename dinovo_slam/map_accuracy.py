@@ -170,7 +170,9 @@ def _load_world_cached(info_path: str, text: str, _poses_stamp: tuple[int, int] 
         w = build_world(name, frames, seed, width, height, route=route)
     except ValueError as exc:
         raise MapAccuracyError(f"{info_file}: cannot rebuild the world ({exc})") from None
-    order = np.asarray(info.get("revisit", {}).get("frame_order", np.arange(frames)), np.int64)
+    # the route frame each sequence frame shows: a revisit repeats frames, a clip is a stretch of the route
+    order = info.get("revisit", info.get("clip", {})).get("frame_order", np.arange(frames))
+    order = np.asarray(order, np.int64)
     poses_file, times_file = folder / "poses" / "00.txt", folder / "sequences" / "00" / "times.txt"
     for f in (poses_file, times_file):
         if not f.is_file():

@@ -37,3 +37,17 @@ def city_turn160(tmp_path_factory) -> Path:
     w, h = CITY_TURN_SIZE
     return render_world("city", tmp_path_factory.getbasetemp() / f"city{CITY_TURN_FRAMES}-s{CITY_TURN_SEED}",
                         frames=CITY_TURN_FRAMES, seed=CITY_TURN_SEED, width=w, height=h)
+
+
+CITY_ONSET_ROUTE, CITY_ONSET_SEED, CITY_ONSET_CLIP = 500, 202, (125, 60)
+
+
+@pytest.fixture(scope="session")
+def city_turn_onset(tmp_path_factory) -> Path:
+    """60 frames at KITTI's resolution (1241x376) of city seed 202's 500-frame route, frames 125-184: a
+    straight stretch, then a turn of ~3 degrees per frame from frame ~20 on (84 degrees by the end; ~52 m). Rendered once per
+    test session (~15 s). Tests read it; none may write into it."""
+    from dinovo_slam.synth import render_world
+
+    return render_world("city", tmp_path_factory.getbasetemp() / "city-onset-s202", frames=CITY_ONSET_ROUTE,
+                        seed=CITY_ONSET_SEED, clip=CITY_ONSET_CLIP)

@@ -50,8 +50,10 @@ def _fmt_row(values) -> str:
     return " ".join(f"{float(v):.9e}" for v in values)
 
 
-def write_layout(world: SynthWorld, out_dir: Path) -> Path:
-    """Everything but the images: calib, times, poses, world.json. Returns the sequence folder."""
+def write_layout(world: SynthWorld, out_dir: Path, order: np.ndarray | None = None) -> Path:
+    """Everything but the images: calib, times, poses, the world's extra files. `order`: the world frames
+    written (a clip), in sequence order; times start at the first one's. Returns the sequence folder."""
+    order = np.arange(world.frames) if order is None else np.asarray(order, np.int64)
     seq = out_dir / "sequences" / SEQUENCE
     (seq / "image_2").mkdir(parents=True, exist_ok=True)
     if world.grey_camera:
@@ -61,12 +63,25 @@ def write_layout(world: SynthWorld, out_dir: Path) -> Path:
     K = world.intrinsics.matrix()
     P = np.hstack([K, np.zeros((3, 1))]).ravel()
     (seq / "calib.txt").write_text("".join(f"P{i}: {_fmt_row(P)}\n" for i in range(4)))
-    (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in world.times))
+    times = world.times[order] - world.times[order[0]]
+    (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
     (out_dir / "poses" / f"{SEQUENCE}.txt").write_text(
-        "".join(_fmt_row(T[:3, :4].ravel()) + "\n" for T in world.poses_wc))
+        "".join(_fmt_row(T[:3, :4].ravel()) + "\n" for T in world.poses_wc[order]))
     for name, text in world.extra_files().items():
+        lines = text.splitlines(keepends=True)
+        if len(order) != world.frames and len(lines) == world.frames:  # per-frame files follow the clip
+            text = "".join(lines[i] for i in order)
         (out_dir / name).write_text(text)
     return seq
+
+
+def parse_clip(text: str) -> tuple[int, int]:
+    """'FIRST:COUNT' -> (first, count)."""
+    try:
+        first, count = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"clip must be FIRST:COUNT (two integers), not {text!r}") from None
+    return first, count
 
 
 def _png_params() -> tuple[list[int], list[int]]:
@@ -91,20 +106,29 @@ def _remove_stale(folder: Path, frames: int) -> None:
 
 def render_world(world: str, out_dir: Path, frames: int | None = None, seed: int = 0, width: int | None = None,
                  height: int | None = None, progress: Callable[[int, int], None] | None = None,
-                 route: str = "auto") -> Path:
+                 route: str = "auto", clip: tuple[int, int] | None = None) -> Path:
     """Render `world` into `out_dir` in the KITTI odometry layout; returns the sequence folder.
 
     Deterministic: the same arguments give byte-identical files. Unknown worlds raise ValueError.
-    `route` is the city's route mode (auto | drive | tour).
+    `route` is the city's route mode (auto | drive | tour). `clip` = (first, count): only these frames of
+    the `frames`-frame route (e.g. one turn of a long drive), numbered from 0; world.json's `clip` holds
+    the route frame of each.
     """
     w = build_world(world, frames, seed, width, height, route=route)
+    order = np.arange(w.frames)
+    if clip is not None:
+        first, count = clip
+        if first < 0 or count < 2 or first + count > w.frames:
+            raise ValueError(f"clip {first}:{count} does not fit the {w.frames}-frame route (FIRST >= 0, "
+                             f"COUNT >= 2, FIRST + COUNT <= frames)")
+        order = np.arange(first, first + count)
     out_dir = Path(out_dir)
-    seq = write_layout(w, out_dir)
+    seq = write_layout(w, out_dir, order)
     img_dir, grey_dir, depth_dir = seq / "image_2", seq / "image_0", seq / "depth"
-    _remove_stale(img_dir, w.frames)
-    _remove_stale(depth_dir, w.frames)
+    _remove_stale(img_dir, len(order))
+    _remove_stale(depth_dir, len(order))
     if grey_dir.is_dir():  # a world without a grey camera over an earlier city: the reader would pick image_0
-        _remove_stale(grey_dir, w.frames if w.grey_camera else 0)
+        _remove_stale(grey_dir, len(order) if w.grey_camera else 0)
         if not w.grey_camera and not any(grey_dir.iterdir()):
             grey_dir.rmdir()
     rgb_params, depth_params = _png_params()
@@ -122,15 +146,17 @@ def render_world(world: str, out_dir: Path, frames: int | None = None, seed: int
     _ = w.scene  # built before the loop (textures, triangles)
     pending = []
     with ThreadPoolExecutor(max_workers=1) as pool:  # PNG encoding overlaps the next frame's rendering
-        for k in range(w.frames):
-            rgb, depth = w.render(k)
+        for k, frame in enumerate(order):
+            rgb, depth = w.render(int(frame))
             pending.append(pool.submit(write, k, rgb, depth))
             if len(pending) > 4:
                 pending.pop(0).result()
             if progress is not None:
-                progress(k + 1, w.frames)
+                progress(k + 1, len(order))
         for f in pending:
             f.result()
     info = w.describe()
+    if clip is not None:
+        info["clip"] = {"first": int(order[0]), "count": int(len(order)), "frame_order": order.tolist()}
     (out_dir / "world.json").write_text(json.dumps(info, indent=2) + "\n")
     return seq
