@@ -115,8 +115,13 @@ def landmark_prior(key: int, p_w: np.ndarray, depth: float, rel_sigma: float) ->
 
 
 def between_noise(sigmas: object) -> gtsam.noiseModel.Base:
-    """(rot, trans) or the 6 GTSAM-ordered sigmas [rx, ry, rz, tx, ty, tz]."""
-    s = np.asarray(sigmas, dtype=np.float64).ravel()
+    """(rot, trans), the 6 GTSAM-ordered sigmas [rx, ry, rz, tx, ty, tz], or a (6, 6) covariance in that order."""
+    c = np.asarray(sigmas, dtype=np.float64)
+    if c.shape == (6, 6):
+        if not np.all(np.isfinite(c)) or not np.allclose(c, c.T) or np.linalg.eigvalsh(c).min() <= 0.0:
+            raise ValueError("pose constraint covariance: expected a finite symmetric positive definite 6x6")
+        return gtsam.noiseModel.Gaussian.Covariance(c)
+    s = c.ravel()
     if s.shape == (2,):
         s = pose_sigmas(float(s[0]), float(s[1]))
     if s.shape != (6,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):

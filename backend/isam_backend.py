@@ -232,7 +232,8 @@ class IsamBackend:
                             sigmas: Sequence[float] | np.ndarray, robust: bool = False) -> list[int]:
         """A BetweenFactorPose3 `T_ij = T_wi^-1 T_wj` between two frames in the graph.
 
-        `sigmas`: (rot rad, trans) or the six GTSAM-ordered [rx, ry, rz, tx, ty, tz]. `robust`: wrap the
+        `sigmas`: (rot rad, trans), the six GTSAM-ordered [rx, ry, rz, tx, ty, tz], or a (6, 6) covariance in
+        that order. `robust`: wrap the
         noise in the configured robust kernel. Returns the factor indices.
         """
         def plan() -> _Op | None:

@@ -121,6 +121,12 @@ class LoopConfig(Section):
                                                             "its iSAM2 cost)")
     proximity_max_pairs: int = Field(8, ge=1, description="frame pairs linked per proximity round")
     proximity_lookback: int = Field(1000, ge=1, description="frames back the proximity search reaches")
+    proximity_constraint: Literal["reprojection", "pose"] = Field(
+        "reprojection", description="reprojection: DPV-SLAM's observations of the old landmarks (iSAM2's most "
+                                    "expensive update: a 600 + 100 frame revisit took 13.4 GB); pose: each "
+                                    "linked pair becomes one pose-to-pose factor (PnP of the old frame's points "
+                                    "at the measured pixels, with its covariance): 3.9 GB there, but demo loop "
+                                    "ATE 0.662 m against 0.436 m (benchmarks/RESULTS.md)")
 
 
 class OutputConfig(Section):

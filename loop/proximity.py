@@ -1,11 +1,12 @@
 """Proximity loop closure (DPV-SLAM): old patches re-projected into recent keyframes with the backend's
 estimate; frame pairs where they barely move (mean flow < `proximity_flow_thresh` px) and that are at least
 `min_separation` frames apart and that revisit a place (camera distance < REVISIT_RATIO x the path
-between them, so that the view ahead on a straight road does not count) get edges measured by the frontend's flow estimator, inserted into the
-backend's iSAM2 graph as one batch of reprojection factors on existing landmarks.
-
-Observations of old landmarks are the expensive kind of iSAM2 update (REFERENCE.md), so one round inserts
-one batch of at most `proximity_max_edges` edges over at most `proximity_max_pairs` pairs.
+between them, so that the view ahead on a straight road does not count) get edges measured by the frontend's flow estimator. With `proximity_constraint: pose` each pair becomes
+one pose-to-pose factor: the old frame's map points at the measured pixels give the relative pose by PnP,
+with its covariance (loop/relative_pose.py). The default, `reprojection`, inserts the edges themselves
+(DPV-SLAM's way) as one batch of reprojection factors on existing landmarks: observations of old landmarks are the
+expensive kind of iSAM2 update (REFERENCE.md), so one round inserts at most `proximity_max_edges` edges over
+at most `proximity_max_pairs` pairs.
 """
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ import numpy as np
 
 from dinovo_slam.config import LoopConfig
 from dinovo_slam.types import FactorBatch, FlowEstimator, Intrinsics
+
+from .relative_pose import relative_pose
 
 log = logging.getLogger("dinovo_slam.loop")
 
@@ -133,6 +136,7 @@ class ProximityDetector:
             if len(chosen) >= cfg.proximity_max_pairs:
                 break
         parts = []
+        points_w: dict[tuple[int, int], np.ndarray] = {}  # the world points of each pair's edges
         budget = cfg.proximity_max_edges
         for flow, i, j in chosen:
             pids, xy, P = pts[i]
@@ -147,11 +151,14 @@ class ProximityDetector:
             n = min(int(ok.sum()), budget)
             sel = np.flatnonzero(ok)[:n]
             parts.append((i, j, pids[vis][sel], got[sel], w[sel], flow))
+            points_w[(i, j)] = P[vis][sel]
             budget -= n
             if budget <= 0:
                 break
         if not parts:
             return 0
+        if cfg.proximity_constraint == "pose":
+            return self._add_pose_constraints(backend, parts, poses, points_w, size[0])
         host = np.concatenate([np.full(len(p[2]), p[0], np.int64) for p in parts])
         tgt = np.concatenate([np.full(len(p[2]), p[1], np.int64) for p in parts])
         z0 = np.zeros((0,), np.int64)
@@ -171,6 +178,30 @@ class ProximityDetector:
         log.info("proximity: %d edges over %d pairs (%s)", len(host), len(parts),
                  ", ".join(f"{p[0]}-{p[1]}" for p in parts))
         return int(len(host))
+
+    def _add_pose_constraints(self, backend, parts, poses, points_w, width: int) -> int:
+        """Each measured pair as one BetweenFactorPose3 from PnP (loop/relative_pose.py); returns the
+        observations used (PnP inliers), as the reprojection path returns its edges."""
+        used, added = 0, []
+        for i, j, _, got, _, flow in parts:
+            P_w, T_wi = points_w[(i, j)], poses[i]
+            P_i = (P_w - T_wi[:3, 3]) @ T_wi[:3, :3]
+            rel = relative_pose(P_i, got, self.intr, np.linalg.inv(T_wi) @ poses[j], width)
+            if rel is None:
+                log.debug("proximity %d-%d: PnP found no consistent pose", i, j)
+                continue
+            try:
+                ids = list(backend.add_pose_constraint(i, j, rel.T_ij, rel.covariance, robust=True))
+            except ValueError as exc:
+                log.warning("proximity constraint %d-%d not inserted: %s", i, j, exc)
+                continue
+            self._linked.add((i, j))
+            self.links.append(ProximityEdge(i, j, rel.inliers, flow, ids))
+            used += rel.inliers
+            added.append(f"{i}-{j} ({rel.inliers} inliers, {rel.residual_px:.2f} px)")
+        if added:
+            log.info("proximity: %d pose constraints (%s)", len(added), ", ".join(added))
+        return used
 
     def summary(self) -> list[dict]:
         return [l.as_dict() for l in self.links]

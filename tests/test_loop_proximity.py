@@ -37,7 +37,7 @@ AWAY = pose_x(25.0)  # a keyframe between the two, far away: the path went round
 
 class FakeBackend:
     def __init__(self, poses: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> None:
-        self.poses, self.points, self.batches = poses, points, []
+        self.poses, self.points, self.batches, self.constraints = poses, points, [], []
 
     def has_frame(self, f):
         return f in self.poses
@@ -51,6 +51,10 @@ class FakeBackend:
     def add(self, batch: FactorBatch):
         self.batches.append(batch)
         return list(range(batch.num_edges))
+
+    def add_pose_constraint(self, i, j, T_ij, cov, robust=False):
+        self.constraints.append((i, j, T_ij, cov, robust))
+        return [len(self.constraints) - 1]
 
 
 @pytest.fixture()
@@ -72,7 +76,8 @@ def detector(cfg: LoopConfig) -> ProximityDetector:
 
 def test_links_the_overlapping_pair_at_the_measured_pixels(scene) -> None:
     old_img, new_img, xy, pts, step = scene
-    cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0)
+    cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0,
+                     proximity_constraint="reprojection")
     det = detector(cfg)
     det.observe(0, old_img)
     det.observe(100, new_img)
@@ -103,3 +108,26 @@ def test_no_link_when_too_close_in_time_or_far_in_view(scene) -> None:
     # the view ahead: close in flow, but the path between the frames is no longer than their distance
     ahead = FakeBackend({0: pose_x(0.0), 100: pose_x(step)}, pts)
     assert det.run(ahead, [0, 100], hosted) == 0 and not ahead.batches
+
+
+def test_links_the_pair_by_one_pose_constraint_at_the_measured_motion(scene) -> None:
+    """`proximity_constraint: pose`: one pose-to-pose factor whose relative pose is the true one (0.2 units to the right),
+    not the map's prediction (0.1), with a covariance that is tight along the measured axes."""
+    old_img, new_img, xy, pts, step = scene
+    cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0,
+                     proximity_constraint="pose")
+    det = detector(cfg)
+    det.observe(0, old_img)
+    det.observe(100, new_img)
+    backend = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(step)}, pts)
+    n = det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)})
+    assert not backend.batches and len(backend.constraints) == 1
+    i, j, T_ij, cov, robust = backend.constraints[0]
+    assert (i, j) == (0, 100) and robust and n >= 0.8 * len(xy)
+    true_x = TRUE_SHIFT_PX * DEPTH / F
+    assert abs(T_ij[0, 3] - true_x) < 0.2 * abs(true_x - step), (T_ij[:3, 3], true_x, step)
+    assert np.abs(T_ij[1:3, 3]).max() < 0.02 and np.allclose(T_ij[:3, :3], np.eye(3), atol=2e-3)
+    sig = np.sqrt(np.diag(cov))
+    assert np.all(sig > 0) and sig[3] < 0.5 * abs(true_x - step)  # x measured: the map's error is resolved at 2 sigma
+    assert det.summary()[0]["inliers"] == n
+    assert det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)}) == 0  # not linked twice

@@ -171,9 +171,9 @@ def test_tracking_loss_is_reported_and_the_system_reinitialises(tracking_loss):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "measured: the re-initialised map scores ATE 0.411 m (1.78 % of 23.1 m) on frames 60-90, 2.5x the "
-    "constant-velocity line's 0.161 m (0.70 %); the undisturbed run scores 0.028 m there. Per-frame step "
-    "ratios show a ~9 % scale jump near frame 78 in the new map"))
+    "measured: the re-initialised map scores ATE 0.187 m (0.81 % of 23.1 m) on frames 60-90 (0.411 m before "
+    "the PnP step of new keyframes), 1.2x the constant-velocity line's 0.161 m (0.70 %); the undisturbed "
+    "run scores 0.028 m there. The new map's two-view scale comes from the extrapolated motion"))
 def test_the_reinitialised_map_beats_half_the_constant_velocity_line(tracking_loss):
     _, traj, gt = tracking_loss
     a, b = 60, LOSS_FRAMES
