@@ -110,11 +110,24 @@ def export(
     run_dir: Annotated[Path, typer.Argument(help="a run folder (or its OUT/latest link) holding map.npz")],
     format_: Annotated[str, typer.Option("--format", "-f", help="ply | colmap")] = "ply",
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output folder (default RUN_DIR/export)")] = None,
-    voxel: Annotated[Optional[float], typer.Option("--voxel", min=0.0, help="voxel size; 0 = none; default auto")] = None,
-    no_outlier_removal: Annotated[bool, typer.Option("--no-outlier-removal")] = False,
+    voxel: Annotated[float, typer.Option("--voxel", min=0.0, help="voxel edge as a fraction of the map's median "
+                                                            "landmark range (its own scale); 0 = none")] = 0.0,
+    voxel_m: Annotated[Optional[float], typer.Option("--voxel-m", min=0.0, help="voxel edge in metres (runs with "
+                                                                            "ground truth: sim3_scale)")] = None,
+    max_range: Annotated[Optional[float], typer.Option("--max-range", min=0.0, help="keep landmarks within this "
+                                                     "x the median range of a camera; 0 = no limit; default 0.85")
+                         ] = None,
+    no_landmark_filter: Annotated[bool, typer.Option("--no-landmark-filter", help="keep every landmark (the raw "
+                                                                                  "map; voxel still applies)")] = False,
+    outlier_removal: Annotated[bool, typer.Option("--outlier-removal/--no-outlier-removal",
+                                                  help="open3d statistical outlier removal, last")] = False,
     renderer: Annotated[str, typer.Option("--renderer", help="auto | open3d | matplotlib (map.png)")] = "auto",
 ) -> None:
-    """The run's final map: coloured PLY + camera path/frusta + PNG, or a COLMAP text model."""
+    """The run's final map: coloured PLY + camera path/frusta + PNG, or a COLMAP text model.
+
+    The PLY keeps the landmarks the map vouches for (dinovo_slam/landmark_quality.py: enough keyframes, in
+    front of them, residuals within 5 pixel sigmas, position uncertainty within 3 % of the range, range within
+    --max-range x the median); RUN_DIR/export/export_ply.json says what was removed and why."""
     from .export import ExportOptions, export_run
 
     if format_ not in ("ply", "colmap"):
@@ -122,8 +135,11 @@ def export(
     if renderer not in ("auto", "open3d", "matplotlib"):
         raise DinovoError(f"--renderer must be auto, open3d or matplotlib, not {renderer!r}")
     _setup_logging(False)
-    res = export_run(run_dir, format_, out, ExportOptions(voxel=voxel, remove_outliers=not no_outlier_removal,
-                                                          renderer=renderer))  # type: ignore[arg-type]
+    opts = ExportOptions(landmark_filter=not no_landmark_filter, voxel=voxel, voxel_m=voxel_m,
+                         remove_outliers=outlier_removal, renderer=renderer)  # type: ignore[arg-type]
+    if max_range is not None:
+        opts.far_range_fraction = max_range
+    res = export_run(run_dir, format_, out, opts)
     typer.echo(json.dumps(res.summary(), indent=2))
 
 

@@ -1,32 +1,45 @@
 """`dinovo export`: the run's final map (the backend's estimate, `map.npz`) as files other tools take.
 
-- `ply`: `map.ply`, the coloured point cloud after voxel downsampling and statistical outlier removal
-  (open3d); `cameras.ply`, a line set holding the camera path and the keyframe frusta (its first K
-  vertices are the K keyframe centres in order, then 4 image-corner vertices per drawn frustum); `map.png`,
-  a picture of the map (open3d's offscreen renderer where it works, else a matplotlib perspective view).
-- `colmap`: `colmap/cameras.txt, images.txt, points3D.txt` (see colmap_io for the conventions).
+- `ply`: `map.ply`, the coloured point cloud of the landmarks the map can vouch for; `cameras.ply`, a line set
+  holding the camera path and the keyframe frusta (its first K vertices are the K keyframe centres in order,
+  then 4 image-corner vertices per drawn frustum); `map.png`, a picture of the map (open3d's offscreen renderer
+  where it works, else a matplotlib perspective view); `export_ply.json`, what was removed and why.
+- `colmap`: `colmap/cameras.txt, images.txt, points3D.txt` (see colmap_io for the conventions), every landmark.
+
+Which landmarks the PLY keeps is decided from what the map knows about each one (landmark_quality: its
+observations, reprojection residuals under the final poses, position uncertainty from its rays, range), not
+from the cloud's geometry. Where they go: where the backend put them (its estimate already minimises the
+reprojection error under the final poses: re-triangulating them moved the demo map's points by 7 mm median
+and the accuracy figures of the kept ones by at most 2 mm). A voxel is optional (off by default: the
+landmarks are sparse, so a voxel thins the good parts of the map as much as the bad), given as a fraction of
+the map's median landmark range (the map's own scale; monocular units are arbitrary) or in metres for a run
+with ground truth (its Sim(3) scale, `sim3_scale` of metrics.json); a voxel keeps its best-determined
+landmark (smallest position sigma) instead of averaging, which would blend points of different surfaces.
+Statistical outlier removal (open3d) is optional too, after all of that.
 """
 from __future__ import annotations
 
 import json
 import logging
+import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from .colmap_io import write_colmap
 from .errors import DinovoError
+from .landmark_quality import FAR_RANGE_FRACTION, WHY, KeepRule, LandmarkStats, judge, landmark_stats, range_limit
+from .landmark_quality import summary as landmark_summary
 from .map_io import MapData, load_map
 
 log = logging.getLogger("dinovo_slam.export")
 
 OUTLIER_NEIGHBOURS = 20  # statistical outlier removal: neighbours looked at per point
 OUTLIER_STD_RATIO = 2.0  # ... a point farther than mean + this x std of the neighbour distances goes
-AUTO_VOXEL_FRACTION = 0.002  # auto voxel size: this fraction of the map's robust extent
 MAX_FRUSTA = 60  # at most this many keyframe frusta are drawn (evenly spaced)
 FRUSTUM_FRACTION = 0.02  # frustum depth: this fraction of the camera path's extent
 PNG_SIZE = (1280, 960)
@@ -34,6 +47,11 @@ VIEW_PERCENTILE = 2.0  # the picture frames the 2-98 percentile of the projected
 OPEN3D_RENDER_TIMEOUT_S = 60.0
 PATH_RGB = (0.9, 0.1, 0.1)
 FRUSTUM_RGB = (0.1, 0.3, 0.9)
+METRICS_FILE = "metrics.json"  # a run with ground truth holds its Sim(3) scale here ...
+SCALE_KEY = "sim3_scale"  # ... metres per map unit (evaluation.Metrics.scale)
+CLOUD_WHY = {"voxel_duplicate": "another landmark of its voxel is better determined (smaller position sigma)",
+             "statistical_outlier": f"farther from its {OUTLIER_NEIGHBOURS} nearest neighbours than mean + "
+                                    f"{OUTLIER_STD_RATIO:g} std (open3d statistical outlier removal)"}
 
 Renderer = Literal["auto", "open3d", "matplotlib"]
 
@@ -44,8 +62,11 @@ class ExportError(DinovoError):
 
 @dataclass
 class ExportOptions:
-    voxel: float | None = None  # None = auto; 0 = no downsampling
-    remove_outliers: bool = True
+    landmark_filter: bool = True  # keep only the landmarks landmark_quality.judge keeps
+    far_range_fraction: float = FAR_RANGE_FRACTION  # its range limit (x the median range); 0 = no limit
+    voxel: float | None = 0.0  # voxel edge as a fraction of the median landmark range; 0 / None = none
+    voxel_m: float | None = None  # or in metres (needs the run's Sim(3) scale in metrics.json)
+    remove_outliers: bool = False  # open3d statistical outlier removal, last
     renderer: Renderer = "auto"
     png: bool = True
 
@@ -58,12 +79,13 @@ class ExportResult:
     points_out: int = 0
     cameras: int = 0
     renderer: str | None = None
-    voxel: float = 0.0
+    voxel: float = 0.0  # map units
+    report: dict[str, Any] = field(default_factory=dict)  # what was removed and why (ply)
 
     def summary(self) -> dict:
         return {"out_dir": str(self.out_dir), "files": {k: str(v) for k, v in self.files.items()},
                 "points_in": self.points_in, "points_out": self.points_out, "cameras": self.cameras,
-                "voxel": self.voxel, "renderer": self.renderer}
+                "voxel": self.voxel, "renderer": self.renderer, **self.report}
 
 
 # --- point cloud -------------------------------------------------------------------------------------------
@@ -75,19 +97,97 @@ def robust_extent(points: np.ndarray) -> float:
     return float(np.linalg.norm(hi - lo))
 
 
-def filter_cloud(points: np.ndarray, rgb: np.ndarray, voxel: float | None, remove_outliers: bool):
-    """Voxel downsampling then statistical outlier removal (open3d); returns (points, rgb, voxel used)."""
+def metres_per_unit(run_dir: Path) -> float | None:
+    """The run's metric scale (its trajectory's Sim(3) alignment to ground truth), None without one."""
+    f = Path(run_dir) / METRICS_FILE
+    try:
+        scale = json.loads(f.read_text()).get(SCALE_KEY) if f.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(scale) if isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0 else None
+
+
+def voxel_size(opts: ExportOptions, median_range: float, scale: float | None) -> float:
+    """The voxel edge in map units (0: none), from a fraction of the median range or from metres."""
+    if opts.voxel_m is not None and opts.voxel:
+        raise ExportError("give the voxel either as a fraction of the median range or in metres, not both")
+    if opts.voxel_m is not None:
+        if opts.voxel_m < 0:
+            raise ExportError(f"voxel in metres must be >= 0, not {opts.voxel_m}")
+        if opts.voxel_m > 0 and scale is None:
+            raise ExportError(f"a voxel in metres needs the run's metric scale ({SCALE_KEY} in {METRICS_FILE}: "
+                              "runs with ground truth write it); give it as a fraction of the median range")
+        return float(opts.voxel_m) / scale if opts.voxel_m > 0 and scale else 0.0
+    frac = float(opts.voxel or 0.0)
+    if frac < 0:
+        raise ExportError(f"voxel must be >= 0, not {frac}")
+    return frac * median_range if frac > 0 and math.isfinite(median_range) else 0.0
+
+
+def best_per_voxel(points: np.ndarray, score: np.ndarray, size: float) -> np.ndarray:
+    """Indices of the lowest-score point of each occupied voxel of edge `size` (ascending)."""
+    if size <= 0 or len(points) == 0:
+        return np.arange(len(points))
+    key = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+    _, cell = np.unique(key, axis=0, return_inverse=True)
+    cell = cell.ravel()
+    order = np.lexsort((score, cell))
+    first = order[np.r_[True, cell[order][1:] != cell[order][:-1]]]
+    return np.sort(first)
+
+
+def statistical_inliers(points: np.ndarray) -> np.ndarray:
+    """Indices open3d's statistical outlier removal keeps (all of them for tiny clouds)."""
     import open3d as o3d
 
+    if len(points) <= OUTLIER_NEIGHBOURS:
+        return np.arange(len(points))
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    pc.colors = o3d.utility.Vector3dVector(np.asarray(rgb, np.float64) / 255.0)
-    size = AUTO_VOXEL_FRACTION * robust_extent(points) if voxel is None else float(voxel)
-    if size > 0:
-        pc = pc.voxel_down_sample(size)
-    if remove_outliers and len(pc.points) > OUTLIER_NEIGHBOURS:
-        pc, _ = pc.remove_statistical_outlier(nb_neighbors=OUTLIER_NEIGHBOURS, std_ratio=OUTLIER_STD_RATIO)
-    out_rgb = np.clip(np.round(np.asarray(pc.colors) * 255.0), 0, 255).astype(np.uint8)
-    return np.asarray(pc.points), out_rgb, size
+    _, kept = pc.remove_statistical_outlier(nb_neighbors=OUTLIER_NEIGHBOURS, std_ratio=OUTLIER_STD_RATIO)
+    return np.sort(np.asarray(kept, np.int64))
+
+
+@dataclass
+class Selection:
+    """The rows of the map's points the PLY holds, the voxel used (map units) and the report."""
+
+    rows: np.ndarray
+    voxel: float
+    report: dict[str, Any]
+
+
+def select_points(m: MapData, opts: ExportOptions, scale: float | None = None) -> Selection:
+    """Landmark rule, then the optional voxel (best landmark per voxel), then optional outlier removal."""
+    stats = landmark_stats(m)
+    median_range, _ = range_limit(stats, 0.0)
+    rows, removed, landmarks = keep_landmarks(stats, opts, scale)
+    size = voxel_size(opts, median_range, scale)
+    rows, removed["voxel_duplicate"] = _subset(rows, best_per_voxel(m.points_w[rows], stats.sigma_unit[rows], size))
+    kept = statistical_inliers(m.points_w[rows]) if opts.remove_outliers else np.arange(len(rows))
+    rows, removed["statistical_outlier"] = _subset(rows, kept)
+    report: dict[str, Any] = {
+        "metres_per_map_unit": scale, "metric_scale_source": f"{METRICS_FILE} {SCALE_KEY}" if scale else None,
+        "landmark_filter": landmarks,
+        "voxel_m": size * scale if scale else None,
+        "voxel_fraction_of_median_range": size / median_range if median_range > 0 else None,
+        "removed": removed,  # each removed point once, under the first reason that applies
+        "why": {**(WHY if opts.landmark_filter else {}), **CLOUD_WHY}}
+    return Selection(rows, size, report)
+
+
+def keep_landmarks(stats: LandmarkStats, opts: ExportOptions,
+                   scale: float | None) -> tuple[np.ndarray, dict[str, int], dict[str, Any] | None]:
+    """Rows the landmark rule keeps (all without the filter), the counts per reason, its report."""
+    if not opts.landmark_filter:
+        return np.arange(stats.num_points), {}, None
+    rule = KeepRule(far_range_fraction=opts.far_range_fraction)
+    j = judge(stats, rule)
+    return np.flatnonzero(j.keep), j.removed(), landmark_summary(stats, j, rule, scale)
+
+
+def _subset(rows: np.ndarray, kept: np.ndarray) -> tuple[np.ndarray, int]:
+    """rows[kept] and how many rows that drops."""
+    return rows[kept], int(len(rows) - len(kept))
 
 
 # --- cameras -----------------------------------------------------------------------------------------------
@@ -251,16 +351,19 @@ def export_run(run_dir: Path, fmt: Literal["ply", "colmap"] = "ply", out: Path |
         res.files["colmap"] = write_colmap(m, out_dir / "colmap")
         res.points_out = m.num_points
     else:
-        _export_ply(m, out_dir, opts, res)
+        _export_ply(m, out_dir, opts, res, metres_per_unit(run_dir))
     (out_dir / f"export_{fmt}.json").write_text(json.dumps(res.summary(), indent=2) + "\n")
     return res
 
 
-def _export_ply(m: MapData, out_dir: Path, opts: ExportOptions, res: ExportResult) -> None:
+def _export_ply(m: MapData, out_dir: Path, opts: ExportOptions, res: ExportResult, scale: float | None) -> None:
     from .map_io import write_ply
 
-    pts, rgb, res.voxel = filter_cloud(m.points_w, m.colors, opts.voxel, opts.remove_outliers)
-    res.points_out = int(pts.shape[0])
+    sel = select_points(m, opts, scale)
+    pts, rgb = m.points_w[sel.rows], m.colors[sel.rows]
+    res.voxel, res.report, res.points_out = sel.voxel, sel.report, int(len(sel.rows))
+    if res.points_out == 0:
+        log.warning("the export keeps none of the map's %d landmarks (%s)", m.num_points, sel.report["removed"])
     res.files["map"] = write_ply(out_dir / "map.ply", pts, rgb)
     res.files["cameras"] = write_camera_lines(out_dir / "cameras.ply", m)
     if not opts.png:

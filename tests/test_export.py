@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from dinovo_slam.colmap_io import (ColmapFormatError, PIXEL_SHIFT, image_name, quat_to_rot, read_colmap,
                                    read_points3d, rot_to_quat)
@@ -120,7 +121,8 @@ def test_ply_export_reads_back_with_open3d(run_dir, tmp_path):
 
     m = load_map(run_dir)
     # without filtering, the cloud is the map, point for point
-    res = export_run(run_dir, "ply", tmp_path / "raw", ExportOptions(voxel=0, remove_outliers=False, png=False))
+    res = export_run(run_dir, "ply", tmp_path / "raw", ExportOptions(landmark_filter=False, voxel=0,
+                                                                     remove_outliers=False, png=False))
     pc = o3d.io.read_point_cloud(str(res.files["map"]))
     assert len(pc.points) == m.num_points
     np.testing.assert_allclose(np.asarray(pc.points), m.points_w, atol=1e-4 * np.abs(m.points_w).max())
@@ -139,13 +141,40 @@ def test_ply_export_filters_and_renders(run_dir, tmp_path):
 
     m = load_map(run_dir)
     res = export_run(run_dir, "ply", tmp_path, ExportOptions(renderer="matplotlib"))
-    n = len(o3d.io.read_point_cloud(str(res.files["map"])).points)
-    assert n == res.points_out
-    assert 0.5 * m.num_points < n < m.num_points  # voxels merged and outliers removed, most points kept
+    pts = np.asarray(o3d.io.read_point_cloud(str(res.files["map"])).points)
+    assert len(pts) == res.points_out
+    assert 0.2 * m.num_points < len(pts) < m.num_points  # landmarks removed, a good part kept
+    # the exported points are map points, unmoved (no voxel by default)
+    d, _ = cKDTree(m.points_w).query(pts)
+    assert d.max() < 1e-4 * np.abs(m.points_w).max()
     img = cv2.imread(str(res.files["png"]))
     assert img is not None and img.shape[0] > 100
     assert (img < 200).any()  # something was drawn on the white background
-    assert (tmp_path / "export_ply.json").is_file()
+    report = json.loads((tmp_path / "export_ply.json").read_text())
+    assert report == json.loads(json.dumps(res.summary()))
+    assert sum(report["removed"].values()) == m.num_points - res.points_out  # every removal has its reason
+    assert report["removed"]["far"] > 0 and set(report["removed"]) <= set(report["why"])
+    assert report["metres_per_map_unit"] == pytest.approx(json.loads((run_dir / "metrics.json").read_text())
+                                                          ["sim3_scale"])
+    limits = report["landmark_filter"]["thresholds"]
+    assert limits["range_limit_m"] == pytest.approx(limits["range_limit"] * report["metres_per_map_unit"])
+
+
+def test_export_improves_the_maps_accuracy(run_dir, drive150, tmp_path):
+    """eval-map of the export against the raw map on the same world: every accuracy figure is better, and a
+    good part of the raw map's points within 0.2 m of the surface stays (on the 600-frame loop at least half
+    does; this short drive has little drift, so its far points are less wrong and the range limit costs more)."""
+    from dinovo_slam.map_accuracy import evaluate_run
+
+    res = export_run(run_dir, "ply", tmp_path, ExportOptions(png=False))
+    world = drive150.parents[1]
+    raw = evaluate_run(run_dir, world)
+    exported = evaluate_run(run_dir, world, map_file=res.files["map"])
+    r, e = raw.figures, exported.figures
+    assert e["median_m"] < r["median_m"] and e["p90_m"] < r["p90_m"] and e["mean_m"] < r["mean_m"]
+    for k in ("0.1", "0.2", "0.5"):
+        assert e["fraction_within_m"][k] > r["fraction_within_m"][k], k
+    assert np.sum(exported.distances <= 0.2) >= 0.3 * np.sum(raw.distances <= 0.2)
 
 
 def test_export_cli(run_dir, tmp_path):
