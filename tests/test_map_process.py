@@ -73,7 +73,20 @@ def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_rev
         assert c["applied_at"] == c["submitted_at"] + lag, c  # exactly: the run does not depend on timing
     assert m["map_worker"]["corrections_applied"] == len(m["map_worker"]["corrections"])
     assert "loop closed" in (res.run_dir / "log.txt").read_text()  # the worker's log reaches log.txt
-    assert m["status"] == "ok" and m["ate_percent_of_path"] < 1.0  # measured 0.54 % (inline: 0.34 %)
+    assert m["status"] == "ok"
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "measured: the loop run (process_lag_frames=20) scores 0.461 m (0.28 %), the same drive without loop "
+    "closure 0.820 m (0.50 %): a ratio of 0.56, short of half. The loop correction leaves error behind "
+    "(issue 'KITTI-scale maps' asks <= 1/3 on the long drive)"))
+def test_loops_halve_the_error_of_the_run_without_them(drive_and_revisit: Path, tmp_path: Path) -> None:
+    """The baseline is the same run without loop closure (not a fixed percentage: the drive without loops
+    already scores 0.50 %, under the 1 % this test used to ask)."""
+    loop = run(drive_and_revisit, tmp_path / "loop", "kitti_loop", "backend.process_lag_frames=20").metrics
+    base = run(drive_and_revisit, tmp_path / "base", "kitti").metrics
+    assert loop["ate_rmse_m"] <= 0.5 * base["ate_rmse_m"], (loop["ate_rmse_m"], base["ate_rmse_m"])
 
 
 def test_a_worker_that_cannot_start_is_reported_before_the_run_folder(drive150: Path, tmp_path: Path) -> None:
