@@ -82,7 +82,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--weights", default="random", help="checkpoint file, or random (default)")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: the config's)")
+    ap.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (default: what `dinovo run` "
+                                                              "takes for the config: runtime.threads, 0 = all cores "
+                                                              "but one for the map worker)")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--memory", action="store_true", help="memory run (default 1000 frames if --frames < 200)")
     ap.add_argument("--seed", type=int, default=0)
@@ -96,7 +98,7 @@ def main() -> None:
     from dinovo_slam.data import open_sequence
     from dinovo_slam.evaluation import evaluate
     from dinovo_slam.frontend import build_frontend
-    from dinovo_slam.pipeline import seed_everything
+    from dinovo_slam.pipeline import frontend_threads, seed_everything
     from dinovo_slam.trajectory import Trajectory
     from dinovo_slam.types import Frame
 
@@ -115,7 +117,11 @@ def main() -> None:
         cfg = load_config(args.config, ["frontend.kind=dinovo", *overrides])
     if args.device == "cuda" and not torch.cuda.is_available():
         sys.exit("--device cuda: no CUDA device available")
-    seed_everything(cfg.runtime.seed, cfg.runtime.threads)
+    # the thread policy of `dinovo run` (runtime.threads; 0 leaves one core to the map worker process), so that
+    # the figure is the one a run gets. Measured here (2 cores, torch/OpenMP/MKL/OpenCV default to 2 threads):
+    # 0 with no worker = 2 threads, 4.56 fps; --threads 2 4.49; --threads 1 2.89 (also beside two nice-19 busy
+    # loops: 4.35 / 4.21 / 2.97); the 0.96 fps for the default beside a compile did not reproduce
+    seed_everything(cfg.runtime.seed, frontend_threads(cfg))
 
     clip = render(args.width, args.height, MEMORY_CLIP if args.memory else frames, args.seed)
     seq = open_sequence(clip, DataConfig(multiple=4))  # keep HxW (multiples of 4) as rendered
