@@ -18,3 +18,7 @@ loop:
   vocabulary: null  # the shipped loop/data/orb_vocab_1000.npz
   max_drift_fraction: 0.1
   max_drift_deg: 10.0
+backend:
+  # two Gauss-Newton iterations over the whole graph at the end: batches inserted at guesses from before a
+  # pending loop correction converge (600 + 70 revisit: ATE 0.461 -> 0.203 m; demo loop unchanged, +8 s)
+  final_refine: 2

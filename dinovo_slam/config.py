@@ -82,6 +82,10 @@ class BackendConfig(Section):
                     "(measured more accurate on KITTI); ~0.1 pins the landmark to its host ray, i.e. the "
                     "frontend's own parametrisation")
     min_weight: float = Field(0.05, ge=0.0, le=1.0, description="edges below this weight are not inserted")
+    final_refine: int = Field(0, ge=0, le=10, description="Gauss-Newton iterations over the whole graph at the "
+                                                          "end of a run, before the outputs (each one batch "
+                                                          "elimination: the last batches, inserted at guesses "
+                                                          "from before a pending loop correction, converge)")
     robust: Literal["huber", "cauchy", "none"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
     asynchronous: bool = False

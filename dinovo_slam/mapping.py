@@ -16,6 +16,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import logging
+import time
 import resource
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -191,6 +192,15 @@ class MapService:
                  len(self.segment_maps), len(est.poses_wc), est.points_w.shape[0])
         self.backend.close()
         self.backend = self._build_backend()
+
+    def finish(self) -> float:
+        """After the last batch, before the outputs: `backend.final_refine` Gauss-Newton iterations over the
+        whole graph (IsamBackend.refine). Returns the seconds it took."""
+        if self.backend is None or self.cfg.backend.final_refine <= 0:
+            return 0.0
+        t0 = time.perf_counter()
+        self.backend.refine(self.cfg.backend.final_refine)
+        return time.perf_counter() - t0
 
     # --- outputs --------------------------------------------------------------------------------------
     def keyframe_poses(self) -> dict[int, np.ndarray] | None:

@@ -111,6 +111,7 @@ class Pipeline:
             self._process_frames()
             self._hand_over(self.frontend.finish())
             self._apply_corrections(self.map.drain())
+            self._finish_map()
         except KeyboardInterrupt:
             self.status = "interrupted"
             log.warning("interrupted: writing what was computed so far")
@@ -210,6 +211,12 @@ class Pipeline:
             log.info("backend correction of %.3f (window extent %.3f): moving the frontend window", worst, extent)
             self.frontend.apply_correction(theirs)
             self.feedbacks += 1
+
+    def _finish_map(self) -> None:
+        if self.cfg.backend.enabled and self.cfg.backend.final_refine > 0:
+            seconds = self.map.call("finish")
+            log.info("final refinement of the map: %d Gauss-Newton iterations, %.1f s",
+                     self.cfg.backend.final_refine, seconds)
 
     # --- outputs -------------------------------------------------------------------------------------
     def _final_keyframe_poses(self) -> dict[int, np.ndarray] | None:

@@ -48,8 +48,12 @@ def test_base_inheritance_kitti_loop_from_kitti_from_default() -> None:
     assert loop.loop.proximity is True and loop.loop.classical is True
     # kitti's own keys survive in the child
     assert loop.data.camera == "auto"
+    # kitti_loop also refines the whole map at the end (a correction may be pending); kitti's other backend
+    # keys survive the merge of the two backend sections
+    assert loop.backend.final_refine == 2 and kitti.backend.final_refine == 0
+    assert loop.backend.model_copy(update={"final_refine": 0}) == kitti.backend
     # the rest is the same
-    assert loop.model_copy(update={"loop": kitti.loop}) == kitti
+    assert loop.model_copy(update={"loop": kitti.loop, "backend": kitti.backend}) == kitti
 
 
 def test_train_preset_overrides_default() -> None:

@@ -77,15 +77,13 @@ def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_rev
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "measured: the loop run (process_lag_frames=20) scores 0.461 m (0.28 %), the same drive without loop "
-    "closure 0.820 m (0.50 %): a ratio of 0.56, short of half. The loop correction leaves error behind "
-    "(issue 'KITTI-scale maps' asks <= 1/3 on the long drive)"))
 def test_loops_halve_the_error_of_the_run_without_them(drive_and_revisit: Path, tmp_path: Path) -> None:
     """The baseline is the same run without loop closure (not a fixed percentage: the drive without loops
-    already scores 0.50 %, under the 1 % this test used to ask)."""
+    already scores 0.50 %, under the 1 % this test used to ask), with kitti_loop's final refinement too, so
+    that the ratio is the loops' alone. Measured: 0.203 m against 0.790 m (0.26); without the final
+    refinement the loop run scored 0.461 m (its last correction was still pending at the end)."""
     loop = run(drive_and_revisit, tmp_path / "loop", "kitti_loop", "backend.process_lag_frames=20").metrics
-    base = run(drive_and_revisit, tmp_path / "base", "kitti").metrics
+    base = run(drive_and_revisit, tmp_path / "base", "kitti", "backend.final_refine=2").metrics
     assert loop["ate_rmse_m"] <= 0.5 * base["ate_rmse_m"], (loop["ate_rmse_m"], base["ate_rmse_m"])
 
 
