@@ -26,7 +26,7 @@ from .data import open_sequence
 from .progress import track
 from .run_folder import attach_log_file, create_run_folder, write_json
 from .trajectory import Trajectory, write_kitti, write_tum
-from .types import FactorBatch, Frame
+from .types import FactorBatch, Frame, FrontendStatus
 
 log = logging.getLogger("dinovo_slam.pipeline")
 
@@ -134,10 +134,9 @@ class Pipeline:
     def _open_map(self):
         from .mapping import open_map
 
-        flow = getattr(self.frontend, "flow_estimator", None)
         if self.cfg.backend.feedback and self.cfg.backend.process:
             log.warning("backend.feedback needs backend.process=false (the backend runs in a worker process): off")
-        return open_map(self.cfg, self.sequence.intrinsics, flow() if callable(flow) else None)
+        return open_map(self.cfg, self.sequence.intrinsics, self.frontend.flow_estimator())
 
     def _apply_corrections(self, corrections) -> None:
         """Move the frontend window by the map's loop corrections that are due."""
@@ -250,11 +249,11 @@ class Pipeline:
         traj = None
         try:
             traj = self._trajectory()
-            fstats = self.frontend.stats()
-            metrics["initialized"] = bool(fstats.get("initialized", True))
+            status = self.frontend.status()
+            metrics["initialized"] = status.initialized
             metrics["keyframes"] = len(self.frontend.keyframe_poses_wc())
-            metrics["frontend_stats"] = fstats
-            metrics["tracking_lost"] = self._tracking_lost(fstats)
+            metrics["frontend_stats"] = self.frontend.stats()
+            metrics["tracking_lost"] = self._tracking_lost(status)
             if self.cfg.backend.enabled:
                 self._map_stats(metrics)
             if not metrics["initialized"]:
@@ -362,7 +361,7 @@ class Pipeline:
             return
         try:
             sample = self.frontend.health_sample(self.cfg.backend.min_weight)
-            self.health.add(index, sample, int(self.frontend.stats().get("reinitialisations", 0)))
+            self.health.add(index, sample, self.frontend.status().reinitialisations)
         except Exception:  # noqa: BLE001 - a diagnostic must not stop tracking
             log.exception("frame %d: health sample failed; no further health samples this run", index)
             self._health_broken = True
@@ -414,7 +413,7 @@ class Pipeline:
     def _follow_reinitialisation(self) -> None:
         """After the frontend re-initialised (tracking lost), the new map shares no observation with the
         old one: the map service starts a new backend segment (this waits for the map worker)."""
-        count = int(self.frontend.stats().get("reinitialisations", 0))
+        count = self.frontend.status().reinitialisations
         if count == self._reinitialisations:
             return
         self._reinitialisations = count
@@ -423,10 +422,9 @@ class Pipeline:
             self.map.call("new_segment")
 
     @staticmethod
-    def _tracking_lost(fstats: dict[str, Any]) -> dict[str, Any]:
-        frames = list(fstats.get("lost_frame_ids", []))
-        return {"count": int(fstats.get("lost_frames", len(frames))), "frames": frames,
-                "reinitialisations": int(fstats.get("reinitialisations", 0))}
+    def _tracking_lost(status: FrontendStatus) -> dict[str, Any]:
+        return {"count": status.lost_frames, "frames": list(status.lost_frame_ids),
+                "reinitialisations": status.reinitialisations}
 
     def _close(self) -> None:
         self.viewer.close()

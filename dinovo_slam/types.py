@@ -117,3 +117,24 @@ class FlowEstimator(Protocol):
     def __call__(self, src: np.ndarray, dst: np.ndarray, pts: np.ndarray,
                  guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ...
+
+
+@dataclass(frozen=True)
+class FrontendStatus:
+    """What the pipeline decides on about a frontend (typed, instead of keys of its `stats()` dict)."""
+
+    initialized: bool
+    reinitialisations: int = 0  # maps started again after a tracking loss
+    lost_frame_ids: tuple[int, ...] = ()  # frames with too few tracked patches
+
+    @property
+    def lost_frames(self) -> int:
+        return len(self.lost_frame_ids)
+
+
+@dataclass
+class FramePatches:
+    """The patches a frontend selected or tracks in one frame: pixels and a weight in [0, 1] each."""
+
+    xy: np.ndarray  # (N, 2)
+    weight: np.ndarray  # (N,)

@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from .errors import DinovoError
-from .types import Frame
+from .types import Frame, FramePatches
 
 log = logging.getLogger("dinovo_slam.viewer")
 
@@ -23,14 +22,6 @@ PATCH_RADIUS_PX = 3.0
 
 class ViewerError(DinovoError):
     """The live viewer cannot start (rerun missing)."""
-
-
-@dataclass
-class FramePatches:
-    """The patches a frontend selected or tracks in one frame: pixels and a weight in [0, 1] each."""
-
-    xy: np.ndarray  # (N, 2)
-    weight: np.ndarray  # (N,)
 
 
 class Viewer(Protocol):
@@ -58,18 +49,8 @@ def weight_colours(weight: np.ndarray) -> np.ndarray:
 
 
 def frame_patches(frontend: object, frame_id: int) -> FramePatches | None:
-    """The patches observed in `frame_id`, read from a frontend with a patch graph (DPVO-style arrays:
-    e_frame, e_patch, e_xy, e_w); None for a frontend without one or a frame that is no keyframe."""
-    g = getattr(frontend, "graph", None)
-    if g is None or not hasattr(g, "e_frame"):
-        return None
-    sel = np.asarray(g.e_frame) == frame_id
-    if not sel.any():
-        hosted = np.asarray(g.p_host) == frame_id  # a new keyframe: its own patches, weight 1
-        if not hosted.any():
-            return None
-        return FramePatches(np.asarray(g.p_xy)[hosted], np.ones(int(hosted.sum())))
-    return FramePatches(np.asarray(g.e_xy)[sel], np.asarray(g.e_w)[sel].mean(axis=1))
+    """The patches of `frame_id`, by the Frontend protocol's `frame_patches` (frontend/protocol.py)."""
+    return frontend.frame_patches(frame_id)  # type: ignore[attr-defined]
 
 
 class RerunViewer:

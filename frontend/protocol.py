@@ -1,16 +1,17 @@
 """The interface every frontend offers the pipeline (DPVO's streaming `track(frame)` then `finish()`)."""
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from dinovo_slam.health import HealthSample
-from dinovo_slam.types import FactorBatch, Frame
+from dinovo_slam.types import FactorBatch, FlowEstimator, Frame, FramePatches, FrontendStatus
 
 
+@runtime_checkable
 class Frontend(Protocol):
-    initialized: bool
+    """Everything the pipeline and the viewer use of a frontend (both frontends implement it)."""
 
     def track(self, frame: Frame) -> FactorBatch:
         """Consume one frame; return the edges frozen by it (often empty)."""
@@ -36,7 +37,21 @@ class Frontend(Protocol):
         """Move the window to better estimates (after a backend or loop correction)."""
         ...
 
+    def status(self) -> FrontendStatus:
+        """Initialised or not, re-initialisations, lost frames: what the pipeline acts on."""
+        ...
+
     def stats(self) -> dict[str, float]:
+        """Timings and counters for metrics.json (reported, never acted on)."""
+        ...
+
+    def flow_estimator(self) -> FlowEstimator | None:
+        """The flow/weight measurement between two arbitrary images that proximity loop closure needs;
+        None when the frontend has none (proximity is then off, with a warning)."""
+        ...
+
+    def frame_patches(self, frame_id: int) -> FramePatches | None:
+        """The patches observed in (or, for a new keyframe, selected in) `frame_id`: the live viewer."""
         ...
 
     def health_sample(self, min_weight: float) -> HealthSample | None:

@@ -14,7 +14,7 @@ import numpy as np
 
 from dinovo_slam.config import FrontendConfig
 from dinovo_slam.health import HealthSample
-from dinovo_slam.types import FactorBatch
+from dinovo_slam.types import FactorBatch, FlowEstimator, FramePatches, FrontendStatus
 
 from .geometry_np import inv_pose
 from .patch_graph import PatchGraph
@@ -37,6 +37,26 @@ class WindowOutputs:
 
     def keyframe_poses_wc(self) -> dict[int, np.ndarray]:
         return self._all_poses_wc()
+
+    def status(self) -> FrontendStatus:
+        return FrontendStatus(bool(getattr(self, "initialized", True)), int(getattr(self, "restarts", 0)),
+                              tuple(int(f) for f in getattr(self, "lost_ids", ())))
+
+    def flow_estimator(self) -> FlowEstimator | None:
+        return None  # overridden by frontends that can measure flow between arbitrary images
+
+    def frame_patches(self, frame_id: int) -> FramePatches | None:
+        """The edges into `frame_id` (image pixel, mean weight); a new keyframe's own patches (weight 1) when
+        nothing is tracked into it yet; None for a frame that is no keyframe in the window."""
+        g = self.graph
+        scale = self.health_pixel_scale  # the graph's pixels -> the image's
+        sel = np.asarray(g.e_frame) == frame_id
+        if not sel.any():
+            hosted = np.asarray(g.p_host) == frame_id
+            if not hosted.any():
+                return None
+            return FramePatches(np.asarray(g.p_xy)[hosted] * scale, np.ones(int(hosted.sum())))
+        return FramePatches(np.asarray(g.e_xy)[sel] * scale, np.asarray(g.e_w)[sel].mean(axis=1))
 
     def window_poses_wc(self) -> dict[int, np.ndarray]:
         return {f: inv_pose(T) for f, T in self.graph.pose_cw.items()}
