@@ -189,8 +189,7 @@ def synth(
 ) -> None:
     """Render a synthetic world with ground-truth poses and depth."""
     from .progress import ProgressCallback
-    from .synth import parse_size, render_world
-    from .synth.writer import parse_clip
+    from .synth import parse_clip, parse_size, render_world
 
     try:
         width, height = parse_size(size) if size is not None else (None, None)

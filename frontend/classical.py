@@ -61,6 +61,7 @@ class ClassicalFrontend(WindowOutputs):
     def __init__(self, cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "cpu", seed: int = 0) -> None:
         self.cfg = cfg
         self.K = intrinsics.as_array()
+        self.K_matrix = intrinsics.matrix()  # 3x3, for OpenCV's geometry
         self.device = torch.device(device)
         self.dtype = torch.float64  # BA in double: the classical graph is small and float32 loses depth precision
         self.graph = PatchGraph()
@@ -171,7 +172,7 @@ class ClassicalFrontend(WindowOutputs):
 
     def _initialise_two_view(self, f0: int, fl: int, ids: np.ndarray, pts0: np.ndarray, ptsl: np.ndarray) -> bool:
         g = self.graph
-        Kmat = np.array([[self.K[0], 0, self.K[2]], [0, self.K[1], self.K[3]], [0, 0, 1]])
+        Kmat = self.K_matrix
         try:
             E, mask = cv2.findEssentialMat(pts0, ptsl, Kmat, method=cv2.RANSAC, prob=0.999,
                                            threshold=ESSENTIAL_PX)
@@ -377,12 +378,11 @@ class ClassicalFrontend(WindowOutputs):
             Pc = np.stack([(xy[:, 0] - cx) / fx / d, (xy[:, 1] - cy) / fy / d, 1.0 / d], axis=1)
             T = inv_pose(g.pose_cw[int(h)])
             X[m] = Pc @ T[:3, :3].T + T[:3, 3]
-        Kmat = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         rvec, _ = cv2.Rodrigues(guess_cw[:3, :3])
         tvec = guess_cw[:3, 3].reshape(3, 1).copy()
         thr = PNP_PX * max(self.image_size or (640, 192)) / 640.0
         try:
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(X, g.e_xy[sel], Kmat, None, rvec=rvec.copy(), tvec=tvec,
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(X, g.e_xy[sel], self.K_matrix, None, rvec=rvec.copy(), tvec=tvec,
                                                      useExtrinsicGuess=True, iterationsCount=100,
                                                      reprojectionError=thr, confidence=0.999)
         except cv2.error:

@@ -29,6 +29,9 @@ class WindowOutputs:
     order: list[int]
     nonkey: dict[int, tuple[int, np.ndarray]]
     K: np.ndarray  # fx, fy, cx, cy of the graph's pixels
+    initialized: bool
+    restarts: int = 0  # re-initialisations after a tracking loss (a frontend that never re-initialises: 0)
+    lost_ids: list[int] | tuple[int, ...] = ()  # frames with too few tracked patches
 
     def _all_poses_wc(self) -> dict[int, np.ndarray]:
         out = {f: inv_pose(T) for f, T in self.graph.retired_cw.items()}
@@ -39,8 +42,7 @@ class WindowOutputs:
         return self._all_poses_wc()
 
     def status(self) -> FrontendStatus:
-        return FrontendStatus(bool(getattr(self, "initialized", True)), int(getattr(self, "restarts", 0)),
-                              tuple(int(f) for f in getattr(self, "lost_ids", ())))
+        return FrontendStatus(bool(self.initialized), int(self.restarts), tuple(int(f) for f in self.lost_ids))
 
     def flow_estimator(self) -> FlowEstimator | None:
         return None  # overridden by frontends that can measure flow between arbitrary images

@@ -60,7 +60,7 @@ def relative_pose(points_i: np.ndarray, pixels_j: np.ndarray, intrinsics: Intrin
 
     PnP RANSAC from the map's guess, Levenberg-Marquardt on the inliers, covariance from the inliers'
     Jacobian. None when too few inliers agree (the revisit is not confirmed by the geometry)."""
-    K = np.array([[intrinsics.fx, 0.0, intrinsics.cx], [0.0, intrinsics.fy, intrinsics.cy], [0.0, 0.0, 1.0]])
+    K = intrinsics.matrix()
     front = points_i[:, 2] > 0
     if front.sum() < MIN_INLIERS:
         return None

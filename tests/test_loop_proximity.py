@@ -74,15 +74,22 @@ def detector(cfg: LoopConfig) -> ProximityDetector:
     return ProximityDetector(cfg, INTR, flow)
 
 
-def test_links_the_overlapping_pair_at_the_measured_pixels(scene) -> None:
+def revisit_round(scene, constraint: str):
+    """One proximity round on the revisit: old keyframe 0, a far-away one (50), the recent one (100) with the
+    map's slightly wrong pose. Returns the detector, the fake backend and the round's count."""
     old_img, new_img, xy, pts, step = scene
     cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0,
-                     proximity_constraint="reprojection")
+                     proximity_constraint=constraint)
     det = detector(cfg)
     det.observe(0, old_img)
     det.observe(100, new_img)
     backend = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(step)}, pts)
-    n = det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)})
+    return det, backend, det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)})
+
+
+def test_links_the_overlapping_pair_at_the_measured_pixels(scene) -> None:
+    _, _, xy, _, _ = scene
+    det, backend, n = revisit_round(scene, "reprojection")
     assert n == len(backend.batches[0].host) and n >= 0.8 * len(xy)
     b = backend.batches[0]
     assert set(b.host.tolist()) == {0} and set(b.target_frame.tolist()) == {100}
@@ -111,16 +118,10 @@ def test_no_link_when_too_close_in_time_or_far_in_view(scene) -> None:
 
 
 def test_links_the_pair_by_one_pose_constraint_at_the_measured_motion(scene) -> None:
-    """`proximity_constraint: pose`: one pose-to-pose factor whose relative pose is the true one (0.2 units to the right),
-    not the map's prediction (0.1), with a covariance that is tight along the measured axes."""
-    old_img, new_img, xy, pts, step = scene
-    cfg = LoopConfig(proximity=True, proximity_every=5, min_separation=30, proximity_flow_thresh=32.0,
-                     proximity_constraint="pose")
-    det = detector(cfg)
-    det.observe(0, old_img)
-    det.observe(100, new_img)
-    backend = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(step)}, pts)
-    n = det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)})
+    """`proximity_constraint: pose`: one pose-to-pose factor whose relative pose is the true one (0.2 units to
+    the right), not the map's prediction (0.1), with a covariance that is tight along the measured axes."""
+    _, _, xy, _, step = scene
+    det, backend, n = revisit_round(scene, "pose")
     assert not backend.batches and len(backend.constraints) == 1
     i, j, T_ij, cov, robust = backend.constraints[0]
     assert (i, j) == (0, 100) and robust and n >= 0.8 * len(xy)

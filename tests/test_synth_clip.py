@@ -8,8 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dinovo_slam.synth import render_world
-from dinovo_slam.synth.writer import parse_clip
+from dinovo_slam.synth import parse_clip, render_world
 
 
 def test_a_clip_is_the_same_frames_of_the_full_route(tmp_path):

@@ -16,8 +16,8 @@ in memory (poses, intrinsics, a renderer) for tests and training.
 """
 from __future__ import annotations
 
-from .worlds import DEFAULTS, WORLDS, SynthWorld, build_world, camera_path, parse_size
+from .worlds import DEFAULTS, WORLDS, SynthWorld, build_world, camera_path, parse_clip, parse_size
 from .writer import load_world_frame_depth, render_world
 
 __all__ = ["WORLDS", "DEFAULTS", "SynthWorld", "build_world", "camera_path", "render_world",
-           "load_world_frame_depth", "parse_size"]
+           "load_world_frame_depth", "parse_clip", "parse_size"]

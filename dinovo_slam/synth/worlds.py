@@ -619,6 +619,15 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def parse_clip(text: str) -> tuple[int, int]:
+    """'FIRST:COUNT' -> (first, count)."""
+    try:
+        first, count = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"clip must be FIRST:COUNT (two integers), not {text!r}") from None
+    return first, count
+
+
 def world_intrinsics(world: str, width: int, height: int) -> Intrinsics:
     d = DEFAULTS[check_world(world)]
     if d.intrinsics is not None:  # a real camera's calibration, scaled to the requested size

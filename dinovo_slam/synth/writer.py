@@ -75,15 +75,6 @@ def write_layout(world: SynthWorld, out_dir: Path, order: np.ndarray | None = No
     return seq
 
 
-def parse_clip(text: str) -> tuple[int, int]:
-    """'FIRST:COUNT' -> (first, count)."""
-    try:
-        first, count = (int(v) for v in text.split(":"))
-    except ValueError:
-        raise ValueError(f"clip must be FIRST:COUNT (two integers), not {text!r}") from None
-    return first, count
-
-
 def _png_params() -> tuple[list[int], list[int]]:
     """Fast lossless PNG settings: textured images hardly compress, so encoding speed wins (the sub
     filter with Huffman-only coding is twice as fast as deflate level 1, for ~20% larger files)."""
