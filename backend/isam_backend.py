@@ -79,6 +79,11 @@ FAR_DEPTH_RATIO = 30.0
 MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
+# the relative-pose chain that replaces frozen landmarks (freeze_before): per link between consecutive frames
+ROOT_FRAMES = 20  # newest frames kept at the root of the Bayes tree by updates that involve old frames
+CHAIN_ROT_SIGMA = 0.002  # rad
+CHAIN_TRANS_FRACTION = 0.02  # of the link's translation
+CHAIN_TRANS_FLOOR = 0.01  # of the median link length (a standing camera)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
 
@@ -190,7 +195,8 @@ class IsamBackend:
         self._scale_frame: int | None = None
         self._counts = dict(batches=0, edges_received=0, edges_inserted=0, edges_below_min_weight=0,
                             edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
-                            patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0)
+                            patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0,
+                            edges_to_frozen=0, landmarks_frozen=0, chain_factors=0)
 
         # ---- iSAM2 side (worker thread in asynchronous mode; guarded by self._lock) ----
         self._lm_relin: float | None = None  # landmark relinearisation threshold, set by the first landmarks
@@ -202,6 +208,10 @@ class IsamBackend:
         self._lm_prior: dict[int, int] = {}  # patch id -> handle of its weak prior
         self._initial = gtsam.Values()
         self._dead_keys: set[int] = set()
+        # frozen landmarks (freeze_before): out of iSAM2, kept in their host camera's coordinates so that
+        # they move with the host's pose; the relative-pose chain that replaced them, per frame pair
+        self._frozen: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # pid -> (host, p_c, rgb)
+        self._chain: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}  # (a, b) -> (handle, T_ab, sig)
         self.records: list[UpdateRecord] = []
         self.failures: list[dict] = []
         self._errors: list[BaseException] = []
@@ -236,8 +246,21 @@ class IsamBackend:
         that order. `robust`: wrap the
         noise in the configured robust kernel. Returns the factor indices.
         """
+        return self.add_pose_constraints([(frame_i, frame_j, T_ij, sigmas, robust)])
+
+    def add_pose_constraints(self, constraints: Sequence[tuple]) -> list[int]:
+        """Several `add_pose_constraint`s (frame_i, frame_j, T_ij, sigmas, robust) in one iSAM2 update: each
+        update that links old frames re-eliminates the path between them, so a proximity round pays once."""
         def plan() -> _Op | None:
-            fi, fj = int(frame_i), int(frame_j)
+            op = self._plan_constraints(constraints, "pose constraint")
+            return self._finish_plan(op) if op.factors else None
+        return self._submit(plan)
+
+    def _plan_constraints(self, constraints: Sequence[tuple], label: str) -> _Op:
+        op = _Op("factors", label, values=gtsam.Values(), record="constraint")
+        checked = []
+        for fi, fj, T_ij, sigmas, robust in constraints:
+            fi, fj = int(fi), int(fj)
             for f in (fi, fj):
                 if f not in self._p_frames:
                     raise ValueError(f"add_pose_constraint: frame {f} is not in the backend's graph")
@@ -245,12 +268,11 @@ class IsamBackend:
             noise = F.between_noise(sigmas)
             if robust and self._kernel is not None:
                 noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
-            op = _Op("factors", f"pose constraint {fi}->{fj}", values=gtsam.Values(), record="constraint")
-            factor = gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise)
+            checked.append((fi, fj, gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise)))
+        for fi, fj, factor in checked:  # validated all before planning any
             self._new_handle(op, factor, X(fi), X(fj))
-            self._counts["pose_constraints"] += 1
-            return self._finish_plan(op)
-        return self._submit(plan)
+        self._counts["pose_constraints"] += len(checked)
+        return op
 
     def remove_factors(self, indices: Iterable[int]) -> None:
         """Remove factors by the indices `add` / `add_pose_constraint` returned (one iSAM2 update).
@@ -271,8 +293,12 @@ class IsamBackend:
             return _Op("remove", f"remove {len(hs)} factors", remove=hs)
         self._submit(plan)
 
-    def reseed(self, poses_wc: Mapping[int, np.ndarray], scales: Mapping[int, float] | None = None) -> None:
+    def reseed(self, poses_wc: Mapping[int, np.ndarray], scales: Mapping[int, float] | None = None,
+               constraints: Sequence[tuple] = ()) -> list[int]:
         """Replace the estimate after a Sim(3) pose-graph correction and rebuild iSAM2, keeping every factor.
+
+        `constraints`: pose constraints (as `add_pose_constraints` takes them, e.g. the loop that caused the
+        correction) inserted with the rebuild instead of in an update after it; returns their indices.
 
         `poses_wc`: corrected T_wc per frame (frames left out keep their estimate). `scales`: per host frame,
         the factor by which the correction scales that frame's landmark depths (default 1). Each landmark is
@@ -290,7 +316,9 @@ class IsamBackend:
                     raise ValueError(f"reseed: scale of frame {f} must be a positive number, got {s}")
             new_poses = {int(f): F.checked_pose(T, f"reseed: pose of frame {f}") for f, T in poses_wc.items()}
             if not self._frames:
-                return
+                return []
+            with self._plan_lock:
+                cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             est = self._isam.calculateEstimate()
             values = gtsam.Values()
             poses: dict[int, np.ndarray] = {}
@@ -307,12 +335,18 @@ class IsamBackend:
                 values.insert(L(pid), gtsam.Point3(p))
             replace = {h: self._frame_prior_factor(f, kind, poses) for f, (h, kind) in self._frame_prior.items()}
             replace.update(self._landmark_priors_at(values, poses))
-            self._rebuild(values, replace, kind="reseed")
+            replace.update(self._rescaled_chain(scales))
+            for pid, (host, p_c, rgb) in list(self._frozen.items()):
+                if host in scales:
+                    self._frozen[pid] = (host, p_c * float(scales[host]), rgb)
+            self._h_slot = _grow(self._h_slot, self._n_handles, -1)
+            self._rebuild(values, replace, kind="reseed", extra=dict(zip(cop.handles, cop.factors)))
             self._initial = values
             with self._plan_lock:
                 self._p_last_guess.update(poses)
                 if self._gauge_frame in poses:
                     self._gauge_pose = poses[self._gauge_frame]
+            return list(cop.handles)
 
     def refine(self, iterations: int = 2) -> None:
         """Gauss-Newton iterations over the whole graph: rebuild iSAM2 linearised at the current estimate.
@@ -334,6 +368,137 @@ class IsamBackend:
                            if kind == "pose"}
                 replace.update(self._landmark_priors_at(est, poses))
                 self._rebuild(est, replace, kind="refine")
+
+    def freeze_before(self, boundary: int) -> int:
+        """Take the landmarks whose every observation is in a frame older than `boundary` out of iSAM2.
+
+        Bounded map cost on long drives: those landmarks leave the optimisation (one iSAM2 update that removes
+        their factors) and are kept in their host camera's coordinates, so they still move with the host's
+        pose (`estimate`, `point_w`, `reseed`). What they held between the old frames is replaced by a chain of
+        relative-pose factors (`BetweenFactorPose3`) between consecutive frames older than `boundary`, at the
+        current estimate's relative pose, sigma CHAIN_ROT_SIGMA rad and CHAIN_TRANS_FRACTION of the step (at
+        least CHAIN_TRANS_FLOOR of the median step): the old map becomes a pose graph that loop constraints
+        can bend, as ORB-SLAM's essential graph. Landmarks observed by a newer frame (a proximity edge, a
+        long track) stay until that frame is old too. Returns the number of landmarks frozen.
+        """
+        self.flush()
+        with self._lock, self._plan_lock:
+            b = int(boundary)
+            old = [pid for pid, host in self._p_landmarks.items() if host < b]
+            freeze, handles = [], []
+            for pid in old:
+                hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
+                hs = hs[self._h_live[hs]] if hs.size else hs
+                keys = self._h_keys[hs].ravel()
+                xs = keys[(keys >> 56) == _X_CHR] & ((1 << 56) - 1)
+                if xs.size and int(xs.max()) < b:
+                    freeze.append(pid)
+                    handles.extend(hs.tolist())
+            if not freeze:
+                return 0
+            frames = sorted(self._frames)
+            pairs = [(f0, f1) for f0, f1 in zip(frames, frames[1:]) if f0 < b and (f0, f1) not in self._chain]
+            # single-variable reads: the graph's whole estimate would cost O(map) per freeze
+            needed = {f for pair in pairs for f in pair} | {self._p_landmarks[pid] for pid in freeze}
+            poses = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in needed}
+            op = _Op("factors", f"freeze {len(freeze)} landmarks before frame {b}", values=gtsam.Values(),
+                     record="freeze")
+            steps = [float(np.linalg.norm(poses[f1][:3, 3] - poses[f0][:3, 3])) for f0, f1 in pairs]
+            floor = CHAIN_TRANS_FLOOR * (float(np.median(steps)) if steps else 1.0)
+            links = []
+            for f0, f1 in pairs:
+                T = np.linalg.inv(poses[f0]) @ poses[f1]
+                sig = F.pose_sigmas(CHAIN_ROT_SIGMA, max(floor, CHAIN_TRANS_FRACTION * float(np.linalg.norm(T[:3, 3]))))
+                h = self._new_handle(op, gtsam.BetweenFactorPose3(X(f0), X(f1), F.pose3(T),
+                                                                  gtsam.noiseModel.Diagonal.Sigmas(sig)), X(f0), X(f1))
+                links.append(((f0, f1), h, T, sig))
+            self._finish_plan(op)  # the chain holds the frames before their landmarks' factors go
+            for pid in freeze:
+                host = self._p_landmarks[pid]
+                T = poses[host]
+                p_c = (np.asarray(self._isam.calculateEstimatePoint3(L(pid))) - T[:3, 3]) @ T[:3, :3]
+                self._frozen[pid] = (host, p_c, self._landmarks[pid][1])
+            self._forget(handles)
+            for pid in freeze:
+                self._p_landmarks.pop(pid, None)
+                self._p_patch_handles.pop(pid, None)
+            op.remove = handles
+            self._h_slot = _grow(self._h_slot, self._n_handles, -1)
+            self._apply_freeze(op, freeze)
+            for key, h, T, sig in links:
+                self._chain[key] = (h, T, sig)
+            self._counts["landmarks_frozen"] += len(freeze)
+            self._counts["chain_factors"] += len(links)
+            self._counts["factors_removed"] += len(handles)
+            return len(freeze)
+
+    def is_frozen(self, patch_ids: Iterable[int]) -> np.ndarray:
+        """Per patch: whether `freeze_before` took it out of the optimisation (its point is still readable)."""
+        with self._lock:
+            return np.array([int(p) in self._frozen for p in patch_ids], dtype=bool)
+
+    def _apply_freeze(self, op: _Op, freeze: list[int]) -> None:
+        """One iSAM2 update: the chain factors in, the frozen landmarks' factors out."""
+        hs = np.asarray([h for h in op.remove if self._h_slot[h] >= 0], dtype=np.int64)
+        slots = [int(s) for s in self._h_slot[hs]]
+        graph = gtsam.NonlinearFactorGraph()
+        for f in op.factors:
+            graph.push_back(f)
+        t0 = time.perf_counter()
+        result = self._isam.update(graph, gtsam.Values(), self._update_params(slots))
+        self._h_slot[hs] = -1
+        new_slots = list(result.getNewFactorsIndices())
+        if op.handles:
+            self._h_slot[np.asarray(op.handles, dtype=np.int64)] = new_slots
+        self._num_factors += len(op.handles) - int(hs.size)
+        for pid in freeze:
+            self._landmarks.pop(pid, None)
+            self._lm_prior.pop(pid, None)
+            if self._initial.exists(L(pid)):
+                self._initial.erase(L(pid))
+        self._record(op.record, time.perf_counter() - t0, len(op.handles))
+
+    def _rescaled_chain(self, scales: Mapping[int, float]) -> dict[int, object]:
+        """Chain factors whose older frame a Sim(3) correction scales: the link's translation scaled with it
+        (reprojection factors are scale-free; the chain that replaced them must not undo a scale correction)."""
+        out = {}
+        for (a, b), (h, T, sig) in list(self._chain.items()):
+            s = float(scales.get(a, 1.0))
+            if s == 1.0 or not self._h_live[h]:
+                continue
+            T = T.copy()
+            T[:3, 3] *= s
+            sig = sig.copy()
+            sig[3:] *= s
+            self._chain[(a, b)] = (h, T, sig)
+            out[h] = gtsam.BetweenFactorPose3(X(a), X(b), F.pose3(T), gtsam.noiseModel.Diagonal.Sigmas(sig))
+        return out
+
+    def _update_params(self, remove_slots: Sequence[int] = (), newest: Iterable[int] = ()) -> gtsam.ISAM2UpdateParams:
+        """Update parameters that keep the newest frames at the root of the Bayes tree.
+
+        By default iSAM2 orders the variables of an update's new and removed factors last (at the root):
+        right for a batch of new frames, wrong for a freeze, a loop constraint or a rebuild, which involve
+        old frames: with those at the root, every later batch re-eliminates the path down to them (measured:
+        10x slower batches after each freeze). Here the newest ROOT_FRAMES frames are constrained last.
+        """
+        p = gtsam.ISAM2UpdateParams()
+        if remove_slots:
+            p.removeFactorIndices = [int(s) for s in remove_slots]
+        keys = gtsam.KeyGroupMap()
+        for f in sorted({*self._frames, *newest})[-ROOT_FRAMES:]:
+            keys.insert2(X(f), 1)
+        p.constrainedKeys = keys
+        return p
+
+    def _frozen_points(self, poses: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """World points of the frozen landmarks, placed by their hosts' poses in `poses`."""
+        out = {}
+        for pid, (host, p_c, _) in self._frozen.items():
+            T = poses.get(host)
+            if T is not None:
+                out[pid] = T[:3, :3] @ p_c + T[:3, 3]
+        return out
 
     def _landmark_priors_at(self, values: gtsam.Values, poses: Mapping[int, np.ndarray]) -> dict[int, object]:
         """Every landmark's weak prior re-centred on `values` (depth measured from its host in `poses`)."""
@@ -391,8 +556,9 @@ class IsamBackend:
             return sorted(self._frames)
 
     def landmark_ids(self) -> list[int]:
+        """Every landmark of the map: optimised and frozen (`freeze_before`)."""
         with self._lock:
-            return sorted(self._landmarks)
+            return sorted([*self._landmarks, *self._frozen])
 
     def pose_wc(self, frame_id: int) -> np.ndarray:
         """Current best T_wc (4x4) of a frame in the graph; KeyError if it is not (yet) there."""
@@ -409,6 +575,10 @@ class IsamBackend:
     def point_w(self, patch_id: int) -> np.ndarray:
         with self._lock:
             p = int(patch_id)
+            if p in self._frozen:
+                host, p_c, _ = self._frozen[p]
+                T = self._isam.calculateEstimatePose3(X(host)).matrix()
+                return T[:3, :3] @ p_c + T[:3, 3]
             if p not in self._landmarks:
                 raise KeyError(f"patch {p} is not in the backend's graph")
             return np.asarray(self._isam.calculateEstimatePoint3(L(p)), dtype=np.float64)
@@ -418,7 +588,7 @@ class IsamBackend:
         with self._lock:
             out = {}
             for p in patch_ids:
-                host = self._landmarks[int(p)][0]
+                host = self._frozen[int(p)][0] if int(p) in self._frozen else self._landmarks[int(p)][0]
                 T = self._isam.calculateEstimatePose3(X(host)).matrix()
                 z = float(((self.point_w(p) - T[:3, 3]) @ T[:3, :3])[2])
                 out[int(p)] = 1.0 / z if z != 0.0 else math.inf
@@ -436,6 +606,13 @@ class IsamBackend:
             if pts.shape[0] != ids.shape[0]:  # pragma: no cover - guards the key-order assumption
                 pts = np.array([vals.atPoint3(L(int(p))) for p in ids]).reshape(-1, 3)
             rgb = np.array([self._landmarks[int(p)][1] for p in ids], dtype=np.uint8).reshape(-1, 3)
+            if self._frozen:
+                frozen = self._frozen_points(poses)
+                ids = np.concatenate([ids, np.fromiter(frozen, np.int64, len(frozen))])
+                pts = np.concatenate([pts, np.array(list(frozen.values())).reshape(-1, 3)])
+                rgb = np.concatenate([rgb, np.array([self._frozen[p][2] for p in frozen], np.uint8).reshape(-1, 3)])
+                order = np.argsort(ids, kind="stable")
+                ids, pts, rgb = ids[order], pts[order], rgb[order]
             return Estimate(poses, pts, ids, rgb)
 
     def patch_factors(self, patch_id: int) -> list[int]:
@@ -462,12 +639,19 @@ class IsamBackend:
         with self._lock:
             return [r.seconds for r in self.records if r.kind == "batch"]
 
+    def sizes(self) -> dict[str, int]:
+        """The graph's size now (cheap: for a per-batch record)."""
+        with self._lock:
+            return dict(frames=len(self._frames), landmarks=len(self._landmarks), frozen_landmarks=len(self._frozen),
+                        factors=self._num_factors)
+
     def stats(self) -> dict:
         with self._lock, self._plan_lock:
             t = np.array([r.seconds for r in self.records if r.kind == "batch"])
             out = dict(self._counts)
             out.update(
                 frames=len(self._frames), landmarks=len(self._landmarks), factors=self._num_factors,
+                frozen_landmarks=len(self._frozen),
                 patches_pending=len(self._p_pending), updates=len(self.records), batch_updates=int(t.size),
                 update_ms_mean=float(t.mean() * 1e3) if t.size else 0.0,
                 update_ms_median=float(np.median(t) * 1e3) if t.size else 0.0,
@@ -623,6 +807,8 @@ class IsamBackend:
                     owner = self._p_landmarks[pid]
                 elif pid in self._p_pending:
                     owner = self._p_pending[pid].host
+                elif pid in self._frozen:
+                    owner = self._frozen[pid][0]
                 else:
                     raise ValueError(f"FactorBatch: edge {e} observes patch {pid}, which is neither new in this "
                                      f"batch nor in the backend")
@@ -630,8 +816,10 @@ class IsamBackend:
             if host_l[e] != owner:
                 raise ValueError(f"FactorBatch: edge {e} says patch {pid} is hosted by frame {host_l[e]}, "
                                  f"but it is hosted by frame {owner}")
-            if keep_l[e]:
+            if keep_l[e] and pid not in self._frozen:
                 by_patch.setdefault(pid, []).append(e)
+            elif pid in self._frozen:
+                self._counts["edges_to_frozen"] += 1
 
         c = self._counts
         c["batches"] += 1
@@ -803,7 +991,8 @@ class IsamBackend:
                 graph.push_back(f)
             t0 = time.perf_counter()
             try:
-                result = self._isam.update(graph, values)
+                result = self._isam.update(graph, values) if op.record == "batch" else \
+                    self._isam.update(graph, values, self._update_params())
             except Exception as exc:  # gtsam raises RuntimeError subclasses; be broad, then recover
                 handles, factors = self._recover(op, handles, factors, values, exc, attempt)
                 continue
@@ -895,8 +1084,10 @@ class IsamBackend:
             del self._lm_prior[p]
         self._record("remove", time.perf_counter() - t0, 0)
 
-    def _rebuild(self, values: gtsam.Values, replace: Mapping[int, object], kind: str) -> None:
-        """A new iSAM2 holding every factor the old one held (priors in `replace` swapped), from `values`.
+    def _rebuild(self, values: gtsam.Values, replace: Mapping[int, object], kind: str,
+                 extra: Mapping[int, object] | None = None) -> None:
+        """A new iSAM2 holding every factor the old one held (priors in `replace` swapped) and the planned
+        factors `extra` (handle -> factor, not yet in iSAM2), from `values`; the newest frames at the root.
 
         Should the batch solve throw on a landmark (e.g. one a Sim(3) re-seed left without a usable
         observation), that landmark's factors are left out (recorded in `failures`) and the rebuild is
@@ -912,6 +1103,10 @@ class IsamBackend:
             for h in order.tolist():
                 f = replace.get(h)
                 graph.push_back(f if f is not None else held.at(int(self._h_slot[h])))
+            added = np.array([h for h in (extra or {}) if self._h_live[h]], dtype=np.int64)
+            for h in added.tolist():
+                graph.push_back(extra[h])
+            order = np.concatenate([order, added])
             isam = gtsam.ISAM2(self._params())
             t0 = time.perf_counter()
             if not graph.size():
@@ -921,7 +1116,7 @@ class IsamBackend:
             if missing:
                 raise BackendError(f"rebuild: no value for {[gtsam.Symbol(k).string() for k in missing[:5]]}")
             try:
-                result = isam.update(graph, _subset(values, keys))
+                result = isam.update(graph, _subset(values, keys), self._update_params())
             except Exception as exc:
                 msg = " ".join(str(exc).split())
                 m = _SYMBOL_RE.search(str(exc))
@@ -931,6 +1126,7 @@ class IsamBackend:
                 dropped += 1
                 continue
             self._h_slot[order] = list(result.getNewFactorsIndices())
+            self._num_factors += int(added.size)
             break
         self._isam = isam
         self._record(kind, time.perf_counter() - t0, int(graph.size()))

@@ -86,6 +86,12 @@ class BackendConfig(Section):
                                                           "end of a run, before the outputs (each one batch "
                                                           "elimination: the last batches, inserted at guesses "
                                                           "from before a pending loop correction, converge)")
+    active_keyframes: int = Field(
+        0, ge=0, description="bounded map cost on long drives: landmarks whose every observation is older than "
+                             "the newest N keyframes leave iSAM2 (kept with their host frame; a relative-pose "
+                             "chain holds the old frames, which loops still bend). 0 = every landmark stays "
+                             "in the optimisation")
+    freeze_every: int = Field(10, ge=1, description="with active_keyframes: keyframes between two freezes")
     robust: Literal["huber", "cauchy", "none"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
     asynchronous: bool = False

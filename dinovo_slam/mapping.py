@@ -16,6 +16,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import logging
+import os
 import time
 import resource
 from collections.abc import Mapping
@@ -85,6 +86,15 @@ def moved_batch(batch: FactorBatch, correction: Correction) -> FactorBatch:
     return dataclasses.replace(batch, pose_guesses_wc=correction.move(batch.pose_guesses_wc))
 
 
+def current_rss_mb() -> float:
+    """This process's resident memory now (MiB; Linux /proc, else the peak)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return peak_rss_mb()
+
+
 def peak_rss_mb() -> float:
     """This process's peak resident memory (MiB): the pipeline's and, in the worker, the map's."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -105,6 +115,8 @@ class MapService:
         self._before: dict[int, np.ndarray] | None = None
         self._after: dict[int, np.ndarray] | None = None
         self._loops_in_batch = 0
+        self.freeze_times: list[tuple[int, int, float]] = []  # (newest frame, landmarks frozen, seconds)
+        self.timeline: list[dict[str, Any]] = []  # per batch (_record_timeline)
 
     # --- construction ---------------------------------------------------------------------------------
     def _build_backend(self):
@@ -147,8 +159,13 @@ class MapService:
             return None
         for c in self.corrections[applied:]:
             batch = moved_batch(batch, c)
+        t0, n_records = time.perf_counter(), len(self.backend.records)
+        loop_marks = {k: len(self.loop.timings.get(k, ())) for k in ("proximity", "correction")}
         self.backend.add(batch)
         self._check_finite(batch, frame)
+        t_add = time.perf_counter()
+        self._freeze_old_landmarks()
+        t_freeze = time.perf_counter()
         self.loop.observe_batch(batch)
         self._before = self._after = None
         self._loops_in_batch = 0
@@ -156,12 +173,43 @@ class MapService:
         # while earlier ones are still on their way to the frontend would stack on stale data
         self.loop.corrections_allowed = applied >= len(self.corrections)
         self.loop.after_update(self.backend, self._on_correction)
+        self._record_timeline(seq, batch, frame, t0, t_add, t_freeze, n_records, loop_marks)
         if self._before is None or self._after is None:
             return None
         before = {f: T for f, T in self._before.items() if f in self._after}
         correction = Correction(seq, before, {f: self._after[f] for f in before}, self._loops_in_batch)
         self.corrections.append(correction)
         return correction
+
+    def _record_timeline(self, seq: int, batch: FactorBatch, frame: int | None, t0: float, t_add: float,
+                         t_freeze: float, n_records: int, loop_marks: dict[str, int]) -> None:
+        """One row of `timeline` per batch: where the map worker's time and memory go (benchmarks/long_run.py)."""
+        recs = self.backend.records[n_records:]
+        upd = [r.seconds for r in recs if r.kind in ("batch", "constraint", "remove", "recovery")]
+        new = {k: float(sum(self.loop.timings.get(k, [])[n:])) for k, n in loop_marks.items()}
+        stats = self.backend.sizes()
+        self.timeline.append(dict(
+            batch=seq, frame=-1 if frame is None else int(frame),
+            newest_keyframe=int(max(batch.pose_guesses_wc)) if batch.pose_guesses_wc else -1,
+            add_s=round(t_add - t0, 5), freeze_s=round(t_freeze - t_add, 5),
+            loop_s=round(time.perf_counter() - t_freeze, 5),
+            isam_update_max_s=round(max(upd), 5) if upd else 0.0, isam_update_total_s=round(sum(upd), 5),
+            reseed_s=round(sum(r.seconds for r in recs if r.kind == "reseed"), 5),
+            proximity_s=round(new["proximity"], 5), correction_s=round(new["correction"], 5),
+            loops=self._loops_in_batch, frames=stats["frames"], landmarks=stats["landmarks"],
+            frozen=stats["frozen_landmarks"], factors=stats["factors"], rss_mb=round(current_rss_mb(), 1)))
+
+    def _freeze_old_landmarks(self) -> None:
+        """Every `freeze_every` batches, landmarks older than the newest `active_keyframes` keyframes leave
+        the optimisation (IsamBackend.freeze_before): iSAM2's cost stays bounded on long drives."""
+        b = self.cfg.backend
+        if b.active_keyframes <= 0 or self._batches % b.freeze_every:
+            return
+        frames = self.backend.frame_ids()
+        if len(frames) > b.active_keyframes:
+            t0 = time.perf_counter()
+            n = self.backend.freeze_before(frames[-b.active_keyframes])
+            self.freeze_times.append((frames[-1], n, time.perf_counter() - t0))
 
     def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> None:
         if self._before is None:  # several corrections after one batch: from before the first to after the last
@@ -234,6 +282,9 @@ class MapService:
 
     def peak_rss_mb(self) -> float:
         return peak_rss_mb()
+
+    def timeline_rows(self) -> list[dict[str, Any]]:
+        return self.timeline
 
     def close(self) -> None:
         if self.backend is not None:

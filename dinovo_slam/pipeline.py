@@ -21,16 +21,19 @@ import numpy as np
 
 from .config import Config, save_config
 from .errors import TrajectoryError
-from .mapping import peak_rss_mb
+from .mapping import current_rss_mb, peak_rss_mb
 from .data import open_sequence
 from .progress import track
-from .run_folder import attach_log_file, create_run_folder, write_json
+from .run_folder import attach_log_file, create_run_folder, write_csv, write_json
 from .trajectory import Trajectory, write_kitti, write_tum
 from .types import FactorBatch, Frame, FrontendStatus
 
 log = logging.getLogger("dinovo_slam.pipeline")
 
 FEEDBACK_FRACTION = 0.05  # backend/frontend disagreement (fraction of the compared path) that triggers feedback
+
+
+TIMELINE_COLUMNS = ("frame", "wall_s", "track_s", "map_wait_s", "rss_mb")  # timeline.csv, one row per frame
 
 
 def resolve_device(name: str) -> str:
@@ -103,6 +106,7 @@ class Pipeline:
         self.skipped: list[int] = []
         self.feedbacks = 0
         self.count = 0  # frames tracked so far: the clock of the map worker's lag
+        self.timeline: list[tuple] = []  # per frame: index, wall s, track s, wait for the map s, RSS MiB
         self._start_map_record()
         self._start_health()
         self.status, self.error = "ok", None
@@ -172,14 +176,21 @@ class Pipeline:
             from .loop.vocabulary import to_gray
 
             self.map.observe_frame(frame.index, to_gray(frame.image))
+        t0 = time.perf_counter()
         batch = self.frontend.track(frame)
+        t_track = time.perf_counter() - t0
         self.count += 1
         self._check_frontend_finite(frame.index, batch)
         self._sample_health(frame.index)
         self.viewer.on_frame(frame, self.frontend, self.map if self.cfg.backend.enabled else None)
         self._hand_over(batch)
-        self._apply_corrections(self.map.due(self.count))
+        t0 = time.perf_counter()
+        due = self.map.due(self.count)
+        t_wait = time.perf_counter() - t0
+        self._apply_corrections(due)
         self._follow_reinitialisation()
+        self.timeline.append((frame.index, round(time.perf_counter() - self.t_start, 4), round(t_track, 5),
+                              round(t_wait, 5), round(current_rss_mb(), 1)))
 
     def _hand_over(self, batch: FactorBatch) -> None:
         if not self.cfg.backend.enabled or batch.num_edges == 0:
@@ -270,6 +281,7 @@ class Pipeline:
         except Exception as exc:  # noqa: BLE001 - metrics.json must still be written
             log.exception("writing outputs failed")
             metrics["output_error"] = f"{type(exc).__name__}: {exc}"
+        write_csv(self.run_dir / "timeline.csv", [dict(zip(TIMELINE_COLUMNS, r)) for r in self.timeline])
         write_json(self.run_dir / "metrics.json", metrics)
         return RunResult(self.run_dir, metrics, traj, self.status, self.error)
 
@@ -277,6 +289,7 @@ class Pipeline:
         """The map's statistics; a map worker that died costs these, not the trajectory written after them."""
         metrics["map_worker"] = self.map.stats()
         try:
+            write_csv(self.run_dir / "map_timeline.csv", self.map.call("timeline_rows"))
             metrics["backend_stats"] = self.map.call("backend_stats")
             if self.map.mode == "process":
                 metrics["map_worker"]["peak_rss_mb"] = self.map.call("peak_rss_mb")

@@ -1,6 +1,7 @@
 """Run folders: `OUT/<YYYYmmdd-HHMMSS>/` plus an `OUT/latest` link; a run never overwrites another."""
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import os
@@ -53,6 +54,18 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write JSON atomically (temp file + rename), so an interrupt never leaves half a file."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rows of equal keys as CSV (header from the first row), atomically; nothing is written for no rows."""
+    if not rows:
+        return
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
     os.replace(tmp, path)
 
 

@@ -293,10 +293,11 @@ class LoopCloser:
         moved = float(np.linalg.norm(T_new[:3, 3] - poses[c.frame_j][:3, 3]))
         turned = rotation_angle_deg(T_new[:3, :3].T @ poses[c.frame_j][:3, :3])
         t0 = time.perf_counter()
-        backend.reseed(result.poses_wc, result.scales)
-        self.timings["reseed"].append(time.perf_counter() - t0)
         loop = AcceptedLoop(c, score, moved, turned)
-        loop.factor_ids = self._add_loop_factor(backend, c)
+        # the loop's constraint goes in with the re-seed's rebuild: an update after it would re-eliminate
+        # the whole loop once more
+        loop.factor_ids = list(backend.reseed(result.poses_wc, result.scales, [self._loop_factor(c)]))
+        self.timings["reseed"].append(time.perf_counter() - t0)
         self.loops.append(loop)
         log.info("loop closed %d-%d (%s, %d inliers, score %.3f): frame %d moved %.2f, turned %.2f deg; "
                  "pose graph error %.1f -> %.1f", c.frame_i, c.frame_j, c.source, c.inliers, score, c.frame_j,
@@ -313,11 +314,12 @@ class LoopCloser:
             backend.remove_factors(loop.factor_ids)
         loop.removed = True
 
-    def _add_loop_factor(self, backend, c: LoopConstraint) -> list[int]:
+    def _loop_factor(self, c: LoopConstraint) -> tuple:
+        """The loop's robust pose constraint in the backend (frame_i, frame_j, T_ij, sigmas, robust)."""
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = c.rotation, c.translation
         ts = max(LOOP_TRANS_SIGMA_MIN, LOOP_TRANS_SIGMA_FRACTION * float(np.linalg.norm(c.translation)))
-        return list(backend.add_pose_constraint(c.frame_i, c.frame_j, T, (LOOP_ROT_SIGMA, ts), robust=True))
+        return (c.frame_i, c.frame_j, T, (LOOP_ROT_SIGMA, ts), True)
 
     def _check_loops(self, backend) -> None:
         """Remove (by factor index) every kept loop the corrected map now contradicts."""

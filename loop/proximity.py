@@ -159,6 +159,13 @@ class ProximityDetector:
             return 0
         if cfg.proximity_constraint == "pose":
             return self._add_pose_constraints(backend, parts, poses, points_w, size[0])
+        # landmarks the backend froze (backend.active_keyframes) take no new observations: such a pair
+        # becomes a pose constraint from the same measurements
+        frozen = [p for p in parts if backend.is_frozen(p[2]).any()]
+        parts = [p for p in parts if not backend.is_frozen(p[2]).any()]
+        used = self._add_pose_constraints(backend, frozen, poses, points_w, size[0]) if frozen else 0
+        if not parts:
+            return used
         host = np.concatenate([np.full(len(p[2]), p[0], np.int64) for p in parts])
         tgt = np.concatenate([np.full(len(p[2]), p[1], np.int64) for p in parts])
         z0 = np.zeros((0,), np.int64)
@@ -177,12 +184,12 @@ class ProximityDetector:
         self.links[-1].factor_ids = ids  # the round's factors (removable together)
         log.info("proximity: %d edges over %d pairs (%s)", len(host), len(parts),
                  ", ".join(f"{p[0]}-{p[1]}" for p in parts))
-        return int(len(host))
+        return int(len(host)) + used
 
     def _add_pose_constraints(self, backend, parts, poses, points_w, width: int) -> int:
         """Each measured pair as one BetweenFactorPose3 from PnP (loop/relative_pose.py); returns the
         observations used (PnP inliers), as the reprojection path returns its edges."""
-        used, added = 0, []
+        used, added, found = 0, [], []
         for i, j, _, got, _, flow in parts:
             P_w, T_wi = points_w[(i, j)], poses[i]
             P_i = (P_w - T_wi[:3, 3]) @ T_wi[:3, :3]
@@ -190,13 +197,18 @@ class ProximityDetector:
             if rel is None:
                 log.debug("proximity %d-%d: PnP found no consistent pose", i, j)
                 continue
-            try:
-                ids = list(backend.add_pose_constraint(i, j, rel.T_ij, rel.covariance, robust=True))
-            except ValueError as exc:
-                log.warning("proximity constraint %d-%d not inserted: %s", i, j, exc)
-                continue
+            found.append((i, j, flow, rel))
+        if not found:
+            return 0
+        try:  # one update for the round: each update linking old frames re-eliminates the path between them
+            ids = list(backend.add_pose_constraints([(i, j, rel.T_ij, rel.covariance, True)
+                                                     for i, j, _, rel in found]))
+        except ValueError as exc:
+            log.warning("proximity constraints not inserted: %s", exc)
+            return 0
+        for (i, j, flow, rel), fid in zip(found, ids):
             self._linked.add((i, j))
-            self.links.append(ProximityEdge(i, j, rel.inliers, flow, ids))
+            self.links.append(ProximityEdge(i, j, rel.inliers, flow, [fid]))
             used += rel.inliers
             added.append(f"{i}-{j} ({rel.inliers} inliers, {rel.residual_px:.2f} px)")
         if added:

@@ -108,9 +108,10 @@ class FakeBackend:
     def estimate(self) -> Estimate:
         return Estimate(dict(self.poses), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3), np.uint8))
 
-    def reseed(self, poses, scales) -> None:
+    def reseed(self, poses, scales, constraints=()) -> list[int]:
         self.reseeds += 1
         self.poses.update({int(f): np.asarray(T) for f, T in poses.items()})
+        return [self.add_pose_constraint(*c)[0] for c in constraints]
 
     def add_pose_constraint(self, i, j, T, sigmas, robust=False) -> list[int]:
         self.constraints.append((i, j))

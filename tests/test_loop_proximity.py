@@ -52,9 +52,12 @@ class FakeBackend:
         self.batches.append(batch)
         return list(range(batch.num_edges))
 
-    def add_pose_constraint(self, i, j, T_ij, cov, robust=False):
-        self.constraints.append((i, j, T_ij, cov, robust))
-        return [len(self.constraints) - 1]
+    def add_pose_constraints(self, items):
+        self.constraints += [tuple(c) for c in items]
+        return list(range(len(self.constraints) - len(items), len(self.constraints)))
+
+    def is_frozen(self, pids):
+        return np.zeros(len(pids), bool)
 
 
 @pytest.fixture()

@@ -55,6 +55,12 @@ def test_lag_zero_never_waits_for_the_worker(drive150: Path, tmp_path: Path) -> 
     mw = res.metrics["map_worker"]
     assert mw["lag_frames"] == 0 and mw["waits"] == 0 and mw["wait_s_total"] == 0.0, mw
     assert res.metrics["status"] == "ok" and res.metrics["ate_percent_of_path"] < 1.0
+    # the timelines of both processes (benchmarks/long_run.py reads them)
+    frames = np.genfromtxt(res.run_dir / "timeline.csv", delimiter=",", names=True)
+    assert frames.size == 60 and (frames["rss_mb"] > 0).all() and (np.diff(frames["wall_s"]) >= 0).all()
+    assert frames["map_wait_s"].max() < 1e-3  # lag 0: the frontend never waited
+    batches = np.genfromtxt(res.run_dir / "map_timeline.csv", delimiter=",", names=True)
+    assert batches.size >= 40 and (batches["rss_mb"] > 0).all() and (batches["factors"] > 0).all()
 
 
 @pytest.mark.slow
@@ -76,15 +82,34 @@ def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_rev
     assert m["status"] == "ok"
 
 
+@pytest.fixture(scope="module")
+def no_loop_run(drive_and_revisit: Path, tmp_path_factory) -> dict:
+    """The baseline of the loop tests: the same run without loop closure (kitti_loop's final refinement
+    too, so that a ratio is the loops' alone). Measured 0.790 m."""
+    return run(drive_and_revisit, tmp_path_factory.mktemp("base"), "kitti", "backend.final_refine=2").metrics
+
+
 @pytest.mark.slow
-def test_loops_halve_the_error_of_the_run_without_them(drive_and_revisit: Path, tmp_path: Path) -> None:
-    """The baseline is the same run without loop closure (not a fixed percentage: the drive without loops
-    already scores 0.50 %, under the 1 % this test used to ask), with kitti_loop's final refinement too, so
-    that the ratio is the loops' alone. Measured: 0.203 m against 0.790 m (0.26); without the final
-    refinement the loop run scored 0.461 m (its last correction was still pending at the end)."""
+def test_loops_halve_the_error_of_the_run_without_them(drive_and_revisit: Path, tmp_path: Path,
+                                                       no_loop_run: dict) -> None:
+    """Not a fixed percentage: the drive without loops already scores 0.50 %, under the 1 % this test used
+    to ask. Measured: 0.203 m against 0.790 m (0.26); without the final refinement the loop run scored
+    0.461 m (its last correction was still pending at the end)."""
     loop = run(drive_and_revisit, tmp_path / "loop", "kitti_loop", "backend.process_lag_frames=20").metrics
-    base = run(drive_and_revisit, tmp_path / "base", "kitti", "backend.final_refine=2").metrics
-    assert loop["ate_rmse_m"] <= 0.5 * base["ate_rmse_m"], (loop["ate_rmse_m"], base["ate_rmse_m"])
+    assert loop["ate_rmse_m"] <= 0.5 * no_loop_run["ate_rmse_m"], (loop["ate_rmse_m"], no_loop_run["ate_rmse_m"])
+
+
+@pytest.mark.slow
+def test_loops_still_close_on_frozen_landmarks(drive_and_revisit: Path, tmp_path: Path, no_loop_run: dict) -> None:
+    """With a small active region (backend.active_keyframes) the revisited start is frozen when the drive
+    comes back to it: the classical loop and the proximity pairs must still close on the frozen map
+    (proximity through pose constraints) and halve the error of the run without loops."""
+    res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", "backend.process_lag_frames=20",
+              "backend.active_keyframes=40")
+    m = res.metrics
+    assert m["backend_stats"]["frozen_landmarks"] > 0.5 * m["backend_stats"]["landmarks"], m["backend_stats"]
+    assert any(l["source"] == "classical" and not l["removed"] for l in m["loop_closures"]), m["loop_stats"]
+    assert m["ate_rmse_m"] <= 0.5 * no_loop_run["ate_rmse_m"], (m["ate_rmse_m"], no_loop_run["ate_rmse_m"])
 
 
 def test_a_worker_that_cannot_start_is_reported_before_the_run_folder(drive150: Path, tmp_path: Path) -> None:
