@@ -18,12 +18,15 @@ SCALE_SIGMA_ROT = 1.0  # rad: second frame's rotation (loose)
 MIN_SCALE_BASELINE = 1e-6  # map units: a frame this close to the first one cannot fix the scale
 WEAK_POSE_SIGMA_ROT = 1.0  # rad: every other frame, so a frame seen by too few edges stays determined
 WEAK_POSE_SIGMA_TRANS = 10.0  # map units
-# Every landmark gets an isotropic prior of sigma = depth * LANDMARK_PRIOR_PIXELS * pixel_sigma / f, i.e. as
-# weak as the lateral constraint of one observation blown up to 2000 px: a landmark with no parallax keeps a
-# solvable 3x3 block, while its pull on a landmark that has parallax stays far below the data's (in the
-# synthetic tests: landmark bias < 1e-3 of the initial depth error). 5000 px was measured too weak: on the
-# city world iSAM2 threw IndeterminantLinearSystem on ordinary two-observation landmarks near the image
-# border in a turn, and the batches lost that way (500+ factors each) doubled the map's scale; 2000: none.
+# Every landmark gets an isotropic prior of sigma = depth * LANDMARK_PRIOR_PIXELS * pixel_sigma / f
+# (`backend.landmark_prior_px` overrides it), i.e. as weak as the lateral constraint of one observation blown
+# up to 2000 px: a landmark with no parallax keeps a solvable 3x3 block, while its pull on a landmark that has
+# parallax stays far below the data's (in the synthetic tests: landmark bias < 1e-3 of the initial depth
+# error). 5000 px was measured too weak: on the city world iSAM2 threw IndeterminantLinearSystem on ordinary
+# two-observation landmarks near the image border in a turn, and the batches lost that way (500+ factors
+# each) doubled the map's scale; 2000: none there. On the 4,500-frame city tour 2000 px is too weak after the
+# first loop corrections (27 batches lost in 800 frames with kitti_loop, 143 with backend.active_keyframes
+# =200); 200 px: none, and a map worker twice as fast, but the noise-free tests' 1e-3 exactness is lost.
 LANDMARK_PRIOR_PIXELS = 2000.0
 POSE_CHECK_TOL = 1e-4  # how far from a rotation a guess's 3x3 block may be before it is refused
 
@@ -114,19 +117,25 @@ def landmark_prior(key: int, p_w: np.ndarray, depth: float, rel_sigma: float) ->
     return gtsam.PriorFactorPoint3(key, gtsam.Point3(p_w), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
 
 
-def between_noise(sigmas: object) -> gtsam.noiseModel.Base:
-    """(rot, trans), the 6 GTSAM-ordered sigmas [rx, ry, rz, tx, ty, tz], or a (6, 6) covariance in that order."""
+def between_covariance(sigmas: object) -> np.ndarray:
+    """(rot, trans), the 6 GTSAM-ordered sigmas [rx, ry, rz, tx, ty, tz], or a (6, 6) covariance in that
+    order, as a (6, 6) covariance (ValueError for anything else)."""
     c = np.asarray(sigmas, dtype=np.float64)
     if c.shape == (6, 6):
         if not np.all(np.isfinite(c)) or not np.allclose(c, c.T) or np.linalg.eigvalsh(c).min() <= 0.0:
             raise ValueError("pose constraint covariance: expected a finite symmetric positive definite 6x6")
-        return gtsam.noiseModel.Gaussian.Covariance(c)
+        return c
     s = c.ravel()
     if s.shape == (2,):
         s = pose_sigmas(float(s[0]), float(s[1]))
     if s.shape != (6,) or not np.all(np.isfinite(s)) or np.any(s <= 0.0):
         raise ValueError(f"pose constraint sigmas: expected 2 (rot, trans) or 6 positive values, got {s}")
-    return gtsam.noiseModel.Diagonal.Sigmas(s)
+    return np.diag(s ** 2)
+
+
+def between_noise(sigmas: object) -> gtsam.noiseModel.Base:
+    """The noise model of `between_covariance(sigmas)`."""
+    return gtsam.noiseModel.Gaussian.Covariance(between_covariance(sigmas))
 
 
 def transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -22,9 +22,9 @@ Why the priors (monocular BA is singular without them, and iSAM2 then throws Ind
   scale; the next frame is used instead.
 - A landmark with tiny parallax has an unconstrained depth, and a frame that only a couple of edges reach has
   an unconstrained pose; the weak landmark and pose priors keep every elimination step positive definite while
-  pulling far less than the data (centred on the initial values, they bias a landmark by < 1e-3 of its initial
-  depth error in the synthetic tests; `refine` re-centres them on the estimate, which removes that bias, and
-  `reseed` on the corrected map). Patches with fewer than `MIN_OBSERVATIONS` distinct usable target frames
+  pulling far less than the data (centred on the initial values, they bias a landmark by a small fraction of
+  its initial depth error in the synthetic tests; `refine` re-centres them on the estimate, which removes that
+  bias, and `reseed` on the corrected map). Patches with fewer than `MIN_OBSERVATIONS` distinct usable target frames
   besides the host are not inserted at all: they are kept pending (with their edges) until a later batch
   brings more edges.
 - Should an update still throw, the backend rebuilds iSAM2 from the factors it holds, retries the batch
@@ -42,16 +42,20 @@ Factor indices: `add`, `add_pose_constraint` return the indices iSAM2's update a
 `reseed` (which builds a new iSAM2 whose slots differ): the backend translates them, so `remove_factors`
 takes the indices as they were returned.
 
-Threads: with `cfg.asynchronous`, `add` plans the batch (validation, indices) on the caller's thread and
-queues the iSAM2 update for a worker thread; reads take the same lock as the worker and see the last
-update that finished. Note: the gtsam wrapper holds the GIL during `update`, so the overlap gained is with
-code that releases the GIL (torch, OpenCV), not with pure Python.
+Long drives (`retire_before`, driven by `backend.active_keyframes`): frames older than the active region
+leave iSAM2 with every factor that involves them; their poses are kept, their landmarks frozen in host
+coordinates; the oldest frames that stay are anchored at their estimate. Reads (`frame_ids`, `pose_wc`,
+`estimate`, `point_w`) and `reseed` cover retired frames and frozen points; a pose constraint to a retired
+frame becomes a prior on the other end; batch edges to either are skipped and counted.
+
+Threads: every call runs on the caller's thread, under one lock (the map runs in its own worker process,
+dinovo_slam/map_process.py: the gtsam wrapper holds the GIL during `update`, so a worker thread gained
+nothing, and that mode was removed).
 """
 from __future__ import annotations
 
 import logging
 import math
-import queue
 import re
 import threading
 import time
@@ -79,11 +83,8 @@ FAR_DEPTH_RATIO = 30.0
 MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
-# the relative-pose chain that replaces frozen landmarks (freeze_before): per link between consecutive frames
-ROOT_FRAMES = 20  # newest frames kept at the root of the Bayes tree by updates that involve old frames
-CHAIN_ROT_SIGMA = 0.002  # rad
-CHAIN_TRANS_FRACTION = 0.02  # of the link's translation
-CHAIN_TRANS_FLOOR = 0.01  # of the median link length (a standing camera)
+ROOT_FRAMES = 20  # newest frames kept at the root of the Bayes tree by a retirement (not the removed ones)
+ANCHOR_FRAMES = 2  # oldest frames left in iSAM2 after a retirement, held at their estimate (gauge and scale)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
 
@@ -133,9 +134,6 @@ class _Op:
     record: str = "batch"  # UpdateRecord.kind of its update
 
 
-_STOP = object()
-
-
 def _grow(a: np.ndarray, n: int, fill: int | bool) -> np.ndarray:
     if n <= a.shape[0]:
         return a
@@ -172,7 +170,8 @@ class IsamBackend:
         self.intrinsics = intrinsics
         self._K = F.calibration(intrinsics)
         self._kernel = F.robust_kernel(cfg.robust, cfg.robust_k)
-        self._lm_rel_sigma = F.LANDMARK_PRIOR_PIXELS * cfg.pixel_sigma / (0.5 * (intrinsics.fx + intrinsics.fy))
+        prior_px = cfg.landmark_prior_px or F.LANDMARK_PRIOR_PIXELS
+        self._lm_rel_sigma = prior_px * cfg.pixel_sigma / (0.5 * (intrinsics.fx + intrinsics.fy))
         host_sigma = cfg.pixel_sigma * cfg.host_sigma_ratio
         self._host_noise = F.pixel_noise(np.array([host_sigma, host_sigma]), self._kernel)
 
@@ -196,9 +195,9 @@ class IsamBackend:
         self._counts = dict(batches=0, edges_received=0, edges_inserted=0, edges_below_min_weight=0,
                             edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
                             patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0,
-                            edges_to_frozen=0, landmarks_frozen=0, chain_factors=0)
+                            edges_to_frozen=0, edges_to_retired=0, landmarks_frozen=0, frames_retired=0)
 
-        # ---- iSAM2 side (worker thread in asynchronous mode; guarded by self._lock) ----
+        # ---- iSAM2 side (guarded by self._lock) ----
         self._lm_relin: float | None = None  # landmark relinearisation threshold, set by the first landmarks
         self._isam = gtsam.ISAM2(self._params())
         self._h_slot = np.full(4096, -1, np.int64)  # handle -> iSAM2 factor slot (-1: not in iSAM2)
@@ -208,33 +207,28 @@ class IsamBackend:
         self._lm_prior: dict[int, int] = {}  # patch id -> handle of its weak prior
         self._initial = gtsam.Values()
         self._dead_keys: set[int] = set()
-        # frozen landmarks (freeze_before): out of iSAM2, kept in their host camera's coordinates so that
-        # they move with the host's pose; the relative-pose chain that replaced them, per frame pair
-        self._frozen: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}  # pid -> (host, p_c, rgb)
-        self._chain: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}  # (a, b) -> (handle, T_ab, sig)
+        # retire_before: frames out of iSAM2 with their pose, landmarks frozen in their host camera's
+        # coordinates (they move with the host's pose), per host: (patch ids, points (n, 3), colours)
+        self._retired: dict[int, np.ndarray] = {}
+        self._frozen_host: dict[int, int] = {}  # patch id -> host frame
+        self._frozen_by_host: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._anchors: dict[int, int] = {}  # frame -> handle of the prior that holds it after a retirement
         self.records: list[UpdateRecord] = []
         self.failures: list[dict] = []
-        self._errors: list[BaseException] = []
         self._num_factors = 0
 
         self._closed = False
-        self._queue: queue.Queue | None = None
-        self._thread: threading.Thread | None = None
-        if cfg.asynchronous:
-            self._queue = queue.Queue()
-            self._thread = threading.Thread(target=self._worker, name="isam-backend", daemon=True)
-            self._thread.start()
 
     # ------------------------------------------------------------------ public API: inputs
 
     def add(self, batch: FactorBatch) -> list[int]:
         """Insert a batch (new frames, landmarks, projection factors) with one iSAM2 update.
 
-        Returns the factor indices of everything inserted (in asynchronous mode: the indices the queued
-        update will have). ValueError (nothing changed) if the batch references a frame that is neither in
-        the graph nor in `pose_guesses_wc`, or an unknown patch, or is malformed. Guesses of frames already
-        in the graph are not used as values (the backend's estimate stands), except as the host pose that
-        places a new patch's initial point.
+        Returns the factor indices of everything inserted. ValueError (nothing changed) if the batch
+        references a frame that is neither in the graph nor in `pose_guesses_wc`, or an unknown patch, or is
+        malformed. Guesses of frames already in the graph are not used as values (the backend's estimate
+        stands), except as the host pose that places a new patch's initial point. Edges to a retired frame
+        or a frozen landmark (`retire_before`) are skipped and counted.
         """
         return self._submit(lambda: self._plan_batch(batch))
 
@@ -262,15 +256,30 @@ class IsamBackend:
         for fi, fj, T_ij, sigmas, robust in constraints:
             fi, fj = int(fi), int(fj)
             for f in (fi, fj):
-                if f not in self._p_frames:
+                if f not in self._p_frames and f not in self._retired:
                     raise ValueError(f"add_pose_constraint: frame {f} is not in the backend's graph")
+            if fi in self._retired and fj in self._retired:
+                raise ValueError(f"add_pose_constraint({fi}, {fj}): both frames are retired (out of iSAM2)")
             T = F.checked_pose(T_ij, f"add_pose_constraint({fi}, {fj}): T_ij")
-            noise = F.between_noise(sigmas)
+            cov = F.between_covariance(sigmas)
+            key, prior = None, None
+            if fi in self._retired:  # the old end is fixed: a prior on the new end, same local covariance
+                key, prior = X(fj), self._retired[fi] @ T
+            elif fj in self._retired:  # a prior on frame i, the covariance moved to i's tangent space
+                Ad = gtsam.Pose3(T).AdjointMap()
+                cov = Ad @ cov @ Ad.T
+                key, prior = X(fi), self._retired[fj] @ np.linalg.inv(T)
+            noise = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
             if robust and self._kernel is not None:
                 noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
-            checked.append((fi, fj, gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise)))
-        for fi, fj, factor in checked:  # validated all before planning any
-            self._new_handle(op, factor, X(fi), X(fj))
+            factor = (gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise) if key is None
+                      else gtsam.PriorFactorPose3(key, F.pose3(prior), noise))
+            checked.append((fi, fj, key, factor))
+        for fi, fj, key, factor in checked:  # validated all before planning any
+            if key is None:
+                self._new_handle(op, factor, X(fi), X(fj))
+            else:
+                self._new_handle(op, factor, key)
         self._counts["pose_constraints"] += len(checked)
         return op
 
@@ -308,7 +317,8 @@ class IsamBackend:
         self.flush()
         scales = dict(scales or {})
         with self._lock:
-            unknown = sorted(int(f) for f in set(poses_wc) | set(scales) if int(f) not in self._frames)
+            unknown = sorted(int(f) for f in set(poses_wc) | set(scales)
+                             if int(f) not in self._frames and int(f) not in self._retired)
             if unknown:
                 raise ValueError(f"reseed: frame(s) {unknown[:10]} are not in the backend's graph")
             for f, s in scales.items():
@@ -317,8 +327,6 @@ class IsamBackend:
             new_poses = {int(f): F.checked_pose(T, f"reseed: pose of frame {f}") for f, T in poses_wc.items()}
             if not self._frames:
                 return []
-            with self._plan_lock:
-                cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             est = self._isam.calculateEstimate()
             values = gtsam.Values()
             poses: dict[int, np.ndarray] = {}
@@ -335,10 +343,15 @@ class IsamBackend:
                 values.insert(L(pid), gtsam.Point3(p))
             replace = {h: self._frame_prior_factor(f, kind, poses) for f, (h, kind) in self._frame_prior.items()}
             replace.update(self._landmark_priors_at(values, poses))
-            replace.update(self._rescaled_chain(scales))
-            for pid, (host, p_c, rgb) in list(self._frozen.items()):
+            replace.update({h: F.gauge_prior(X(f), poses[f]) for f, h in self._anchors.items() if f in poses})
+            for f in list(self._retired):
+                if f in new_poses:
+                    self._retired[f] = new_poses[f]
+            for host, (ids, p_c, rgb) in list(self._frozen_by_host.items()):
                 if host in scales:
-                    self._frozen[pid] = (host, p_c * float(scales[host]), rgb)
+                    self._frozen_by_host[host] = (ids, p_c * float(scales[host]), rgb)
+            with self._plan_lock:  # after the retired poses moved: a constraint to one becomes a prior there
+                cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
             self._rebuild(values, replace, kind="reseed", extra=dict(zip(cop.handles, cop.factors)))
             self._initial = values
@@ -369,136 +382,151 @@ class IsamBackend:
                 replace.update(self._landmark_priors_at(est, poses))
                 self._rebuild(est, replace, kind="refine")
 
-    def freeze_before(self, boundary: int) -> int:
-        """Take the landmarks whose every observation is in a frame older than `boundary` out of iSAM2.
+    def retire_before(self, boundary: int) -> int:
+        """Frames older than `boundary` leave iSAM2: the map's optimisation stays the size of the active region.
 
-        Bounded map cost on long drives: those landmarks leave the optimisation (one iSAM2 update that removes
-        their factors) and are kept in their host camera's coordinates, so they still move with the host's
-        pose (`estimate`, `point_w`, `reseed`). What they held between the old frames is replaced by a chain of
-        relative-pose factors (`BetweenFactorPose3`) between consecutive frames older than `boundary`, at the
-        current estimate's relative pose, sigma CHAIN_ROT_SIGMA rad and CHAIN_TRANS_FRACTION of the step (at
-        least CHAIN_TRANS_FLOOR of the median step): the old map becomes a pose graph that loop constraints
-        can bend, as ORB-SLAM's essential graph. Landmarks observed by a newer frame (a proximity edge, a
-        long track) stay until that frame is old too. Returns the number of landmarks frozen.
+        Bounded cost on long drives (DPVO's sliding window, ORB-SLAM's local map): every factor that involves
+        such a frame is removed in one iSAM2 update; their landmarks, and landmarks left with fewer than two
+        observations, are frozen in their host camera's coordinates. A retired frame keeps its pose
+        (`pose_wc`, `frame_ids`), frozen points keep following their host (`estimate`, `point_w`), and a
+        Sim(3) correction (`reseed`) still moves and rescales both: loop closure bends the whole map through
+        the loop module's pose graph, while iSAM2 refines only the active region. The ANCHOR_FRAMES oldest
+        frames that stay are held at their estimate by tight priors (the retired map fixed the gauge and the
+        scale). Returns the number of frames retired.
         """
-        self.flush()
         with self._lock, self._plan_lock:
             b = int(boundary)
-            old = [pid for pid, host in self._p_landmarks.items() if host < b]
-            freeze, handles = [], []
-            for pid in old:
-                hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
-                hs = hs[self._h_live[hs]] if hs.size else hs
-                keys = self._h_keys[hs].ravel()
-                xs = keys[(keys >> 56) == _X_CHR] & ((1 << 56) - 1)
-                if xs.size and int(xs.max()) < b:
-                    freeze.append(pid)
-                    handles.extend(hs.tolist())
-            if not freeze:
+            old = sorted(f for f in self._frames if f < b)
+            stay = sorted(f for f in self._frames if f >= b)
+            if not old or len(stay) < ANCHOR_FRAMES:
                 return 0
-            frames = sorted(self._frames)
-            pairs = [(f0, f1) for f0, f1 in zip(frames, frames[1:]) if f0 < b and (f0, f1) not in self._chain]
-            # single-variable reads: the graph's whole estimate would cost O(map) per freeze
-            needed = {f for pair in pairs for f in pair} | {self._p_landmarks[pid] for pid in freeze}
-            poses = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in needed}
-            op = _Op("factors", f"freeze {len(freeze)} landmarks before frame {b}", values=gtsam.Values(),
-                     record="freeze")
-            steps = [float(np.linalg.norm(poses[f1][:3, 3] - poses[f0][:3, 3])) for f0, f1 in pairs]
-            floor = CHAIN_TRANS_FLOOR * (float(np.median(steps)) if steps else 1.0)
-            links = []
-            for f0, f1 in pairs:
-                T = np.linalg.inv(poses[f0]) @ poses[f1]
-                sig = F.pose_sigmas(CHAIN_ROT_SIGMA, max(floor, CHAIN_TRANS_FRACTION * float(np.linalg.norm(T[:3, 3]))))
-                h = self._new_handle(op, gtsam.BetweenFactorPose3(X(f0), X(f1), F.pose3(T),
-                                                                  gtsam.noiseModel.Diagonal.Sigmas(sig)), X(f0), X(f1))
-                links.append(((f0, f1), h, T, sig))
-            self._finish_plan(op)  # the chain holds the frames before their landmarks' factors go
+            n = self._n_handles
+            live = np.nonzero(self._h_live[:n])[0]
+            keys = self._h_keys[live]
+            old_keys = np.array([X(f) for f in old], dtype=np.uint64).view(np.int64)
+            touches_old = np.isin(keys, old_keys).any(axis=1)
+            # landmarks: hosted by a retiring frame, or left with fewer than two observations
+            lost = keys[touches_old].ravel()
+            lost = lost[(lost >> 56) == _L_CHR] & ((1 << 56) - 1)
+            pids_lost, counts = np.unique(lost, return_counts=True)
+            freeze = [pid for pid, host in self._p_landmarks.items() if host < b]
+            hosted_old = set(freeze)
+            for pid, k in zip(pids_lost.tolist(), counts.tolist()):
+                if pid in hosted_old or pid not in self._p_landmarks:
+                    continue
+                hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
+                if int(self._h_live[hs].sum()) - 1 - k < 2:  # minus its prior and the removed observations
+                    freeze.append(pid)
+            remove = set(live[touches_old].tolist())
             for pid in freeze:
-                host = self._p_landmarks[pid]
-                T = poses[host]
-                p_c = (np.asarray(self._isam.calculateEstimatePoint3(L(pid))) - T[:3, 3]) @ T[:3, :3]
-                self._frozen[pid] = (host, p_c, self._landmarks[pid][1])
-            self._forget(handles)
+                hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
+                remove.update(hs[self._h_live[hs]].tolist())
+            poses = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in {*old, *stay[:ANCHOR_FRAMES]}}
+            by_host: dict[int, list[int]] = {}
+            for pid in freeze:
+                by_host.setdefault(self._p_landmarks[pid], []).append(pid)
+            for host, pids in by_host.items():
+                T = poses[host] if host in poses else self._isam.calculateEstimatePose3(X(host)).matrix()
+                P = np.array([self._isam.calculateEstimatePoint3(L(p)) for p in pids]).reshape(-1, 3)
+                self._add_frozen(host, np.asarray(pids, np.int64), (P - T[:3, 3]) @ T[:3, :3],
+                                 np.array([self._landmarks[p][1] for p in pids], np.uint8).reshape(-1, 3))
+            op = _Op("factors", f"retire {len(old)} frames before {b}", values=gtsam.Values(), record="retire")
+            anchors = {f: self._new_handle(op, F.gauge_prior(X(f), poses[f]), X(f)) for f in stay[:ANCHOR_FRAMES]
+                       if f not in self._anchors}
+            self._finish_plan(op)
+            self._forget(sorted(remove))
             for pid in freeze:
                 self._p_landmarks.pop(pid, None)
                 self._p_patch_handles.pop(pid, None)
-            op.remove = handles
+            for pid in [p for p, d in self._p_pending.items() if d.host < b]:
+                del self._p_pending[pid]  # they would be inserted with a retired host
+            op.remove = sorted(remove)
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
-            self._apply_freeze(op, freeze)
-            for key, h, T, sig in links:
-                self._chain[key] = (h, T, sig)
+            self._apply_retire(op, old, poses)
+            self._anchors.update(anchors)
+            for f in old:
+                self._anchors.pop(f, None)
+                self._p_frames.discard(f)
             self._counts["landmarks_frozen"] += len(freeze)
-            self._counts["chain_factors"] += len(links)
-            self._counts["factors_removed"] += len(handles)
-            return len(freeze)
+            self._counts["frames_retired"] += len(old)
+            self._counts["factors_removed"] += len(remove)
+            return len(old)
+
+    def _add_frozen(self, host: int, ids: np.ndarray, p_c: np.ndarray, rgb: np.ndarray) -> None:
+        if host in self._frozen_by_host:
+            i0, p0, c0 = self._frozen_by_host[host]
+            ids, p_c, rgb = np.concatenate([i0, ids]), np.concatenate([p0, p_c]), np.concatenate([c0, rgb])
+        self._frozen_by_host[host] = (ids, p_c, rgb)
+        for p in ids.tolist():
+            self._frozen_host[p] = host
 
     def is_frozen(self, patch_ids: Iterable[int]) -> np.ndarray:
-        """Per patch: whether `freeze_before` took it out of the optimisation (its point is still readable)."""
+        """Per patch: whether `retire_before` took it out of the optimisation (its point is still readable)."""
         with self._lock:
-            return np.array([int(p) in self._frozen for p in patch_ids], dtype=bool)
+            return np.array([int(p) in self._frozen_host for p in patch_ids], dtype=bool)
 
-    def _apply_freeze(self, op: _Op, freeze: list[int]) -> None:
-        """One iSAM2 update: the chain factors in, the frozen landmarks' factors out."""
+    def is_retired(self, frame_id: int) -> bool:
+        with self._lock:
+            return int(frame_id) in self._retired
+
+    def _apply_retire(self, op: _Op, old: list[int], poses: Mapping[int, np.ndarray]) -> None:
+        """One iSAM2 update: the anchors in, every factor of the retiring frames and frozen landmarks out."""
         hs = np.asarray([h for h in op.remove if self._h_slot[h] >= 0], dtype=np.int64)
         slots = [int(s) for s in self._h_slot[hs]]
         graph = gtsam.NonlinearFactorGraph()
         for f in op.factors:
             graph.push_back(f)
         t0 = time.perf_counter()
-        result = self._isam.update(graph, gtsam.Values(), self._update_params(slots))
-        self._h_slot[hs] = -1
-        new_slots = list(result.getNewFactorsIndices())
-        if op.handles:
-            self._h_slot[np.asarray(op.handles, dtype=np.int64)] = new_slots
-        self._num_factors += len(op.handles) - int(hs.size)
-        for pid in freeze:
-            self._landmarks.pop(pid, None)
-            self._lm_prior.pop(pid, None)
-            if self._initial.exists(L(pid)):
-                self._initial.erase(L(pid))
+        params = gtsam.ISAM2UpdateParams()
+        params.removeFactorIndices = slots
+        if ROOT_FRAMES:  # keep the newest frames at the root (iSAM2 would put the removed factors' there)
+            keys = gtsam.KeyGroupMap()
+            for f in sorted(self._frames)[-ROOT_FRAMES:]:
+                keys.insert2(X(f), 1)
+            params.constrainedKeys = keys
+        try:
+            result = self._isam.update(graph, gtsam.Values(), params)
+        except Exception as exc:  # gtsam raises RuntimeError subclasses: rebuild without the removed factors
+            log.warning("%s: iSAM2 update failed (%s); rebuilding", op.label, " ".join(str(exc).split())[:200])
+            before = {X(f) for f in self._frames} | {L(p) for p in self._landmarks}
+            self._h_slot[hs] = -1
+            self._num_factors -= int(hs.size)
+            self._rebuild(self._isam.getLinearizationPoint(), {}, kind="recovery",
+                          extra=dict(zip(op.handles, op.factors)))
+            present = self._isam.getLinearizationPoint()
+            unused = [k for k in before if not present.exists(k)]
+        else:
+            self._h_slot[hs] = -1
+            if op.handles:
+                self._h_slot[np.asarray(op.handles, dtype=np.int64)] = list(result.getNewFactorsIndices())
+            self._num_factors += len(op.handles) - int(hs.size)
+            unused = list(result.getUnusedKeys())
+        for k in unused:
+            c, idx = _symbol(k)
+            if c == _X_CHR:
+                self._frames.discard(idx)
+                self._frame_prior.pop(idx, None)
+            else:
+                self._landmarks.pop(idx, None)
+                self._lm_prior.pop(idx, None)
+            if self._initial.exists(k):
+                self._initial.erase(k)
+        for f in old:
+            self._retired[f] = poses[f]
+            if f in self._frames:  # pragma: no cover - every factor of a retired frame was removed
+                log.warning("retire: frame %d still has factors in iSAM2", f)
         self._record(op.record, time.perf_counter() - t0, len(op.handles))
 
-    def _rescaled_chain(self, scales: Mapping[int, float]) -> dict[int, object]:
-        """Chain factors whose older frame a Sim(3) correction scales: the link's translation scaled with it
-        (reprojection factors are scale-free; the chain that replaced them must not undo a scale correction)."""
-        out = {}
-        for (a, b), (h, T, sig) in list(self._chain.items()):
-            s = float(scales.get(a, 1.0))
-            if s == 1.0 or not self._h_live[h]:
-                continue
-            T = T.copy()
-            T[:3, 3] *= s
-            sig = sig.copy()
-            sig[3:] *= s
-            self._chain[(a, b)] = (h, T, sig)
-            out[h] = gtsam.BetweenFactorPose3(X(a), X(b), F.pose3(T), gtsam.noiseModel.Diagonal.Sigmas(sig))
-        return out
-
-    def _update_params(self, remove_slots: Sequence[int] = (), newest: Iterable[int] = ()) -> gtsam.ISAM2UpdateParams:
-        """Update parameters that keep the newest frames at the root of the Bayes tree.
-
-        By default iSAM2 orders the variables of an update's new and removed factors last (at the root):
-        right for a batch of new frames, wrong for a freeze, a loop constraint or a rebuild, which involve
-        old frames: with those at the root, every later batch re-eliminates the path down to them (measured:
-        10x slower batches after each freeze). Here the newest ROOT_FRAMES frames are constrained last.
-        """
-        p = gtsam.ISAM2UpdateParams()
-        if remove_slots:
-            p.removeFactorIndices = [int(s) for s in remove_slots]
-        keys = gtsam.KeyGroupMap()
-        for f in sorted({*self._frames, *newest})[-ROOT_FRAMES:]:
-            keys.insert2(X(f), 1)
-        p.constrainedKeys = keys
-        return p
-
-    def _frozen_points(self, poses: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
-        """World points of the frozen landmarks, placed by their hosts' poses in `poses`."""
-        out = {}
-        for pid, (host, p_c, _) in self._frozen.items():
+    def _frozen_points(self, poses: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ids, world points and colours of the frozen landmarks, placed by their hosts' poses in `poses`."""
+        ids, pts, rgb = [np.zeros(0, np.int64)], [np.zeros((0, 3))], [np.zeros((0, 3), np.uint8)]
+        for host, (i, p_c, c) in self._frozen_by_host.items():
             T = poses.get(host)
             if T is not None:
-                out[pid] = T[:3, :3] @ p_c + T[:3, 3]
-        return out
+                ids.append(i)
+                pts.append(p_c @ T[:3, :3].T + T[:3, 3])
+                rgb.append(c)
+        return np.concatenate(ids), np.concatenate(pts), np.concatenate(rgb)
 
     def _landmark_priors_at(self, values: gtsam.Values, poses: Mapping[int, np.ndarray]) -> dict[int, object]:
         """Every landmark's weak prior re-centred on `values` (depth measured from its host in `poses`)."""
@@ -515,29 +543,12 @@ class IsamBackend:
         return out
 
     def flush(self) -> None:
-        """Wait until every queued batch is in the graph (no-op in synchronous mode).
-
-        Raises BackendError if the worker met an error it could not handle since the last flush.
-        """
-        if self._queue is not None:
-            self._queue.join()
-        with self._lock:
-            errors, self._errors = self._errors, []
-        if errors:
-            raise BackendError(f"backend worker failed {len(errors)} time(s); first: {errors[0]!r}") from errors[0]
+        """Every call is applied when it returns: nothing to wait for (kept for callers that read after
+        writing, so that the contract does not depend on how the backend schedules its updates)."""
 
     def close(self) -> None:
-        """Insert everything still queued, stop the worker. Further add() calls raise BackendError."""
-        if self._closed:
-            return
+        """Further add() calls raise BackendError."""
         self._closed = True
-        if self._thread is not None and self._queue is not None:
-            self._queue.put(_STOP)
-            self._thread.join()
-            self._thread = None
-        with self._lock:
-            for exc in self._errors:
-                log.error("backend worker error: %r", exc)
 
     def __enter__(self) -> "IsamBackend":
         return self
@@ -548,22 +559,26 @@ class IsamBackend:
     # ------------------------------------------------------------------ public API: outputs
 
     def has_frame(self, frame_id: int) -> bool:
+        """Whether the map has the frame: in iSAM2 or retired (`retire_before`)."""
         with self._lock:
-            return int(frame_id) in self._frames
+            return int(frame_id) in self._frames or int(frame_id) in self._retired
 
     def frame_ids(self) -> list[int]:
+        """Every keyframe of the map, retired ones included."""
         with self._lock:
-            return sorted(self._frames)
+            return sorted([*self._frames, *self._retired])
 
     def landmark_ids(self) -> list[int]:
-        """Every landmark of the map: optimised and frozen (`freeze_before`)."""
+        """Every landmark of the map: optimised and frozen (`retire_before`)."""
         with self._lock:
-            return sorted([*self._landmarks, *self._frozen])
+            return sorted([*self._landmarks, *self._frozen_host])
 
     def pose_wc(self, frame_id: int) -> np.ndarray:
-        """Current best T_wc (4x4) of a frame in the graph; KeyError if it is not (yet) there."""
+        """Current best T_wc (4x4) of a frame in the map; KeyError if it is not (yet) there."""
         with self._lock:
             f = int(frame_id)
+            if f in self._retired:
+                return self._retired[f].copy()
             if f not in self._frames:
                 raise KeyError(f"frame {f} is not in the backend's graph")
             return self._isam.calculateEstimatePose3(X(f)).matrix()
@@ -575,10 +590,11 @@ class IsamBackend:
     def point_w(self, patch_id: int) -> np.ndarray:
         with self._lock:
             p = int(patch_id)
-            if p in self._frozen:
-                host, p_c, _ = self._frozen[p]
-                T = self._isam.calculateEstimatePose3(X(host)).matrix()
-                return T[:3, :3] @ p_c + T[:3, 3]
+            if p in self._frozen_host:
+                host = self._frozen_host[p]
+                ids, p_c, _ = self._frozen_by_host[host]
+                T = self.pose_wc(host)
+                return T[:3, :3] @ p_c[int(np.flatnonzero(ids == p)[0])] + T[:3, 3]
             if p not in self._landmarks:
                 raise KeyError(f"patch {p} is not in the backend's graph")
             return np.asarray(self._isam.calculateEstimatePoint3(L(p)), dtype=np.float64)
@@ -588,8 +604,8 @@ class IsamBackend:
         with self._lock:
             out = {}
             for p in patch_ids:
-                host = self._frozen[int(p)][0] if int(p) in self._frozen else self._landmarks[int(p)][0]
-                T = self._isam.calculateEstimatePose3(X(host)).matrix()
+                host = self._frozen_host[int(p)] if int(p) in self._frozen_host else self._landmarks[int(p)][0]
+                T = self.pose_wc(host)
                 z = float(((self.point_w(p) - T[:3, 3]) @ T[:3, :3])[2])
                 out[int(p)] = 1.0 / z if z != 0.0 else math.inf
             return out
@@ -597,20 +613,20 @@ class IsamBackend:
     def estimate(self) -> Estimate:
         """All poses and landmark points (ids, colours) of the graph, from one full solve of the Bayes tree."""
         with self._lock:
-            if not self._frames:
+            if not self._frames and not self._retired:
                 return Estimate({}, np.zeros((0, 3)), np.zeros((0,), np.int64), np.zeros((0, 3), np.uint8))
             vals = self._isam.calculateEstimate()
-            poses = {f: vals.atPose3(X(f)).matrix() for f in sorted(self._frames)}
+            poses = {f: vals.atPose3(X(f)).matrix() for f in self._frames}
+            poses.update({f: T.copy() for f, T in self._retired.items()})
+            poses = dict(sorted(poses.items()))
             ids = np.array(sorted(self._landmarks), dtype=np.int64)
             pts = gtsam.utilities.extractPoint3(vals).reshape(-1, 3)  # in key order = patch-id order
             if pts.shape[0] != ids.shape[0]:  # pragma: no cover - guards the key-order assumption
                 pts = np.array([vals.atPoint3(L(int(p))) for p in ids]).reshape(-1, 3)
             rgb = np.array([self._landmarks[int(p)][1] for p in ids], dtype=np.uint8).reshape(-1, 3)
-            if self._frozen:
-                frozen = self._frozen_points(poses)
-                ids = np.concatenate([ids, np.fromiter(frozen, np.int64, len(frozen))])
-                pts = np.concatenate([pts, np.array(list(frozen.values())).reshape(-1, 3)])
-                rgb = np.concatenate([rgb, np.array([self._frozen[p][2] for p in frozen], np.uint8).reshape(-1, 3)])
+            if self._frozen_by_host:
+                f_ids, f_pts, f_rgb = self._frozen_points(poses)
+                ids, pts, rgb = np.concatenate([ids, f_ids]), np.concatenate([pts, f_pts]), np.concatenate([rgb, f_rgb])
                 order = np.argsort(ids, kind="stable")
                 ids, pts, rgb = ids[order], pts[order], rgb[order]
             return Estimate(poses, pts, ids, rgb)
@@ -642,7 +658,8 @@ class IsamBackend:
     def sizes(self) -> dict[str, int]:
         """The graph's size now (cheap: for a per-batch record)."""
         with self._lock:
-            return dict(frames=len(self._frames), landmarks=len(self._landmarks), frozen_landmarks=len(self._frozen),
+            return dict(frames=len(self._frames), landmarks=len(self._landmarks),
+                        frozen_landmarks=len(self._frozen_host), retired_frames=len(self._retired),
                         factors=self._num_factors)
 
     def stats(self) -> dict:
@@ -651,7 +668,7 @@ class IsamBackend:
             out = dict(self._counts)
             out.update(
                 frames=len(self._frames), landmarks=len(self._landmarks), factors=self._num_factors,
-                frozen_landmarks=len(self._frozen),
+                frozen_landmarks=len(self._frozen_host), retired_frames=len(self._retired),
                 patches_pending=len(self._p_pending), updates=len(self.records), batch_updates=int(t.size),
                 update_ms_mean=float(t.mean() * 1e3) if t.size else 0.0,
                 update_ms_median=float(np.median(t) * 1e3) if t.size else 0.0,
@@ -660,7 +677,6 @@ class IsamBackend:
                 landmark_relinearize_threshold=self._lm_relin,
                 failures=len(self.failures),
                 factors_rejected=sum(len(f["handles"]) for f in self.failures),
-                queued=self._queue.qsize() if self._queue is not None else 0,
             )
             return out
 
@@ -669,33 +685,11 @@ class IsamBackend:
     def _submit(self, plan) -> list[int]:
         if self._closed:
             raise BackendError("the backend is closed")
-        if self._queue is None:
-            with self._lock, self._plan_lock:
-                op = plan()
-                if op is not None:
-                    self._apply(op)
-        else:
-            with self._plan_lock:
-                op = plan()
-                if op is not None:
-                    self._queue.put(op)
+        with self._lock, self._plan_lock:
+            op = plan()
+            if op is not None:
+                self._apply(op)
         return list(op.handles) if op is not None else []
-
-    def _worker(self) -> None:
-        assert self._queue is not None
-        while True:
-            op = self._queue.get()
-            try:
-                if op is _STOP:
-                    return
-                with self._lock:
-                    self._apply(op)
-            except Exception as exc:  # recorded; flush() raises it on the caller's thread
-                log.exception("backend worker: %s failed", getattr(op, "label", op))
-                with self._lock:
-                    self._errors.append(exc)
-            finally:
-                self._queue.task_done()
 
     # ------------------------------------------------------------------ planning (caller's thread)
 
@@ -782,7 +776,8 @@ class IsamBackend:
                 raise ValueError(f"FactorBatch: patch {pid} is described as new but is already known")
             new_desc[pid] = _Pending(int(nhost[k]), nxy[k].copy(), inv[k], rgb8[k], [], {})
         referenced = set(host.tolist()) | set(tgt.tolist()) | set(nhost.tolist())
-        missing = sorted(f for f in referenced if f not in self._p_frames and f not in guesses)
+        missing = sorted(f for f in referenced if f not in self._p_frames and f not in guesses
+                         and f not in self._retired)
         if missing:
             raise ValueError(f"FactorBatch: frame(s) {missing[:10]} are not in the backend's graph and have no "
                              f"pose guess in pose_guesses_wc")
@@ -793,6 +788,11 @@ class IsamBackend:
         to_host = finite & (tgt == host)
         strong = finite & (wmin >= cfg.min_weight) & (wmin > 0.0)
         keep = strong & ~to_host
+        if self._retired:  # a retired frame takes no new factors (retire_before)
+            gone = np.fromiter(self._retired, np.int64, len(self._retired))
+            retired = np.isin(host, gone) | np.isin(tgt, gone)
+            self._counts["edges_to_retired"] += int((keep & retired).sum())
+            keep &= ~retired
         sig = cfg.pixel_sigma / np.sqrt(np.where(keep[:, None], w, 1.0))  # per-axis sigma of each edge
         pids_l, host_l, tgt_l, keep_l = pids.tolist(), host.tolist(), tgt.tolist(), keep.tolist()
         by_patch: dict[int, list[int]] = {}
@@ -807,8 +807,8 @@ class IsamBackend:
                     owner = self._p_landmarks[pid]
                 elif pid in self._p_pending:
                     owner = self._p_pending[pid].host
-                elif pid in self._frozen:
-                    owner = self._frozen[pid][0]
+                elif pid in self._frozen_host:
+                    owner = self._frozen_host[pid]
                 else:
                     raise ValueError(f"FactorBatch: edge {e} observes patch {pid}, which is neither new in this "
                                      f"batch nor in the backend")
@@ -816,10 +816,10 @@ class IsamBackend:
             if host_l[e] != owner:
                 raise ValueError(f"FactorBatch: edge {e} says patch {pid} is hosted by frame {host_l[e]}, "
                                  f"but it is hosted by frame {owner}")
-            if keep_l[e] and pid not in self._frozen:
-                by_patch.setdefault(pid, []).append(e)
-            elif pid in self._frozen:
+            if pid in self._frozen_host:
                 self._counts["edges_to_frozen"] += 1
+            elif keep_l[e]:
+                by_patch.setdefault(pid, []).append(e)
 
         c = self._counts
         c["batches"] += 1
@@ -836,6 +836,9 @@ class IsamBackend:
         inv_depths = [d.inv_depth for _, d in candidates if math.isfinite(d.inv_depth) and d.inv_depth > 0.0]
         min_inv_depth = float(np.median(inv_depths)) / FAR_DEPTH_RATIO if inv_depths else 0.0
         for pid, desc in candidates:
+            if desc.host in self._retired:
+                self._p_pending.pop(pid, None)
+                continue
             if not (math.isfinite(desc.inv_depth) and desc.inv_depth > 0.0):
                 c["patches_invalid"] += 1
                 log.debug("patch %d: invalid inverse depth %r or pixel; not inserted", pid, desc.inv_depth)
@@ -991,8 +994,7 @@ class IsamBackend:
                 graph.push_back(f)
             t0 = time.perf_counter()
             try:
-                result = self._isam.update(graph, values) if op.record == "batch" else \
-                    self._isam.update(graph, values, self._update_params())
+                result = self._isam.update(graph, values)
             except Exception as exc:  # gtsam raises RuntimeError subclasses; be broad, then recover
                 handles, factors = self._recover(op, handles, factors, values, exc, attempt)
                 continue
@@ -1116,7 +1118,7 @@ class IsamBackend:
             if missing:
                 raise BackendError(f"rebuild: no value for {[gtsam.Symbol(k).string() for k in missing[:5]]}")
             try:
-                result = isam.update(graph, _subset(values, keys), self._update_params())
+                result = isam.update(graph, _subset(values, keys))
             except Exception as exc:
                 msg = " ".join(str(exc).split())
                 m = _SYMBOL_RE.search(str(exc))

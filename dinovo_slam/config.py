@@ -87,14 +87,17 @@ class BackendConfig(Section):
                                                           "elimination: the last batches, inserted at guesses "
                                                           "from before a pending loop correction, converge)")
     active_keyframes: int = Field(
-        0, ge=0, description="bounded map cost on long drives: landmarks whose every observation is older than "
-                             "the newest N keyframes leave iSAM2 (kept with their host frame; a relative-pose "
-                             "chain holds the old frames, which loops still bend). 0 = every landmark stays "
-                             "in the optimisation")
-    freeze_every: int = Field(10, ge=1, description="with active_keyframes: keyframes between two freezes")
+        0, ge=0, description="bounded map cost on long drives: keyframes older than the newest N leave iSAM2 "
+                             "(pose kept, landmarks frozen with their host; loop corrections still move them "
+                             "through the Sim(3) pose graph, but bundle adjustment no longer refines them). "
+                             "0 = every keyframe stays in the optimisation")
+    freeze_every: int = Field(10, ge=1, description="with active_keyframes: keyframes between two retirements")
+    landmark_prior_px: float | None = Field(
+        None, gt=0.0, description="strength of each landmark's weak prior, as pixels of one observation "
+                                  "(null: 2000, backend/factors.py); 200 keeps iSAM2 solvable after loop "
+                                  "corrections on the long city tour, where 2000 loses batches")
     robust: Literal["huber", "cauchy", "none"] = "huber"
     robust_k: float = Field(2.0, gt=0.0)
-    asynchronous: bool = False
     process: bool = Field(
         True, description="run the backend and the loop module in a worker process: the frontend never waits "
                           "for an iSAM2 update or a loop correction (see process_lag_frames)")
@@ -104,9 +107,7 @@ class BackendConfig(Section):
                               "deterministic; the frontend waits only if the worker is more than N frames "
                               "behind (measured: map_worker.wait_s_total in metrics.json). 0: never wait, "
                               "apply corrections when they arrive (live cameras; not deterministic)")
-    feedback: bool = Field(False, description="move the frontend window to the backend estimate on large "
-                                             "corrections (for loop closure; off: it raised the 600-frame "
-                                             "loop ATE from 1.41 m to 3.29 m)")
+
 
 
 class LoopConfig(Section):

@@ -137,10 +137,9 @@ def _serve(inbox, outbox, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimat
 
 
 class MapProcess:
-    """The pipeline's handle on a map service in a worker process (same interface as `InlineMap`)."""
+    """The pipeline's handle on a map service in a worker process (`MapHandle`, as `InlineMap`)."""
 
     mode = "process"
-    backend = None  # the backend lives in the worker (the pipeline's inline-only feedback checks this)
 
     def __init__(self, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> None:
         self.lag = int(cfg.backend.process_lag_frames)
@@ -258,8 +257,9 @@ class MapProcess:
                                      loops=correction.loops))
         return [correction]
 
-    def call(self, name: str, *args: Any) -> Any:
-        """Run a service method in the worker, after everything queued before it; wait for its result."""
+    def _call(self, name: str, *args: Any) -> Any:
+        """Run a service method in the worker, after everything queued before it; wait for its result
+        (the message protocol's name for it: the typed methods below are the interface)."""
         if self._closed:
             raise MapWorkerError("the map worker is closed")
         rid = self._rid
@@ -273,8 +273,35 @@ class MapProcess:
             raise error
         return value
 
+    def finish(self) -> float:
+        return self._call("finish")
+
+    def new_segment(self) -> None:
+        self._call("new_segment")
+
     def estimate(self) -> Estimate | None:
-        return self.call("estimate")
+        return self._call("estimate")
+
+    def full_estimate(self) -> Estimate | None:
+        return self._call("full_estimate")
+
+    def keyframe_poses(self) -> dict[int, np.ndarray] | None:
+        return self._call("keyframe_poses")
+
+    def backend_stats(self) -> dict[str, Any] | None:
+        return self._call("backend_stats")
+
+    def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]:
+        return self._call("loop_summary", metres_per_unit)
+
+    def loop_stats(self) -> dict[str, Any]:
+        return self._call("loop_stats")
+
+    def timeline_rows(self) -> list[dict[str, Any]]:
+        return self._call("timeline_rows")
+
+    def worker_peak_rss_mb(self) -> float | None:
+        return self._call("peak_rss_mb")
 
     def stats(self) -> dict[str, Any]:
         w = np.array([s for _, s in self.waits])

@@ -21,7 +21,7 @@ import time
 import resource
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -115,7 +115,7 @@ class MapService:
         self._before: dict[int, np.ndarray] | None = None
         self._after: dict[int, np.ndarray] | None = None
         self._loops_in_batch = 0
-        self.freeze_times: list[tuple[int, int, float]] = []  # (newest frame, landmarks frozen, seconds)
+        self.freeze_times: list[tuple[int, int, float]] = []  # (newest frame, frames retired, seconds)
         self.timeline: list[dict[str, Any]] = []  # per batch (_record_timeline)
 
     # --- construction ---------------------------------------------------------------------------------
@@ -135,7 +135,7 @@ class MapService:
             from .backend.pose_graph import optimize_pose_graph as solver
         loop_cfg = cfg.loop if cfg.backend.enabled else cfg.loop.model_copy(
             update={"classical": False, "proximity": False})  # loops act on the backend's map
-        return build_loop_closer(loop_cfg, self.intrinsics, cfg.runtime.seed, solver, flow)
+        return build_loop_closer(loop_cfg, self.intrinsics, cfg.runtime.seed, solver, flow, cfg.backend.min_weight)
 
     @property
     def loop_enabled(self) -> bool:
@@ -197,18 +197,19 @@ class MapService:
             reseed_s=round(sum(r.seconds for r in recs if r.kind == "reseed"), 5),
             proximity_s=round(new["proximity"], 5), correction_s=round(new["correction"], 5),
             loops=self._loops_in_batch, frames=stats["frames"], landmarks=stats["landmarks"],
-            frozen=stats["frozen_landmarks"], factors=stats["factors"], rss_mb=round(current_rss_mb(), 1)))
+            frozen=stats["frozen_landmarks"], retired=stats["retired_frames"], factors=stats["factors"],
+            rss_mb=round(current_rss_mb(), 1)))
 
     def _freeze_old_landmarks(self) -> None:
-        """Every `freeze_every` batches, landmarks older than the newest `active_keyframes` keyframes leave
-        the optimisation (IsamBackend.freeze_before): iSAM2's cost stays bounded on long drives."""
+        """Every `freeze_every` batches, keyframes older than the newest `active_keyframes` leave iSAM2 with
+        their landmarks (IsamBackend.retire_before): iSAM2's cost stays bounded on long drives."""
         b = self.cfg.backend
         if b.active_keyframes <= 0 or self._batches % b.freeze_every:
             return
         frames = self.backend.frame_ids()
         if len(frames) > b.active_keyframes:
             t0 = time.perf_counter()
-            n = self.backend.freeze_before(frames[-b.active_keyframes])
+            n = self.backend.retire_before(frames[-b.active_keyframes])
             self.freeze_times.append((frames[-1], n, time.perf_counter() - t0))
 
     def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> None:
@@ -219,8 +220,6 @@ class MapService:
 
     def _check_finite(self, batch: FactorBatch, frame: int | None) -> None:
         """The backend's poses of the frames a batch touched must stay finite (checked after each add)."""
-        if self.cfg.backend.asynchronous:  # reading back would wait for the worker thread: checked at the end
-            return
         frames = sorted(set(batch.pose_guesses_wc) & set(self.backend.frame_ids()))
         for f, T in self.backend.poses_wc(frames).items():
             if not np.isfinite(T).all():
@@ -291,8 +290,33 @@ class MapService:
             self.backend.close()
 
 
+class MapHandle(Protocol):
+    """Everything the pipeline (and the viewer: `estimate`) uses of the map, in either mode: `InlineMap`
+    runs the service on the pipeline's thread, `MapProcess` (dinovo_slam/map_process.py) in a worker."""
+
+    mode: str  # "inline" | "process"
+    loop_enabled: bool
+
+    def observe_frame(self, index: int, gray: np.ndarray) -> None: ...
+    def submit(self, batch: FactorBatch, frame: int | None, count: int) -> None: ...
+    def due(self, count: int) -> list[Correction]: ...
+    def drain(self) -> list[Correction]: ...
+    def finish(self) -> float: ...
+    def new_segment(self) -> None: ...
+    def estimate(self) -> Estimate | None: ...
+    def full_estimate(self) -> Estimate | None: ...
+    def keyframe_poses(self) -> dict[int, np.ndarray] | None: ...
+    def backend_stats(self) -> dict[str, Any] | None: ...
+    def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]: ...
+    def loop_stats(self) -> dict[str, Any]: ...
+    def timeline_rows(self) -> list[dict[str, Any]]: ...
+    def worker_peak_rss_mb(self) -> float | None: ...
+    def stats(self) -> dict[str, Any]: ...
+    def close(self) -> None: ...
+
+
 class InlineMap:
-    """The map service on the pipeline's thread (`backend.process=false`)."""
+    """The map service on the pipeline's thread (`backend.process=false`); implements `MapHandle`."""
 
     mode = "inline"
 
@@ -301,10 +325,6 @@ class InlineMap:
         self.loop_enabled = self.service.loop_enabled
         self._due: list[Correction] = []
         self.applied = 0
-
-    @property
-    def backend(self):
-        return self.service.backend
 
     def observe_frame(self, index: int, gray: np.ndarray) -> None:
         self.service.observe_frame(index, gray)
@@ -323,11 +343,35 @@ class InlineMap:
     def drain(self) -> list[Correction]:
         return self.due(0)
 
-    def call(self, name: str, *args: Any) -> Any:
-        return getattr(self.service, name)(*args)
+    def finish(self) -> float:
+        return self.service.finish()
+
+    def new_segment(self) -> None:
+        self.service.new_segment()
 
     def estimate(self) -> Estimate | None:
         return self.service.estimate()
+
+    def full_estimate(self) -> Estimate | None:
+        return self.service.full_estimate()
+
+    def keyframe_poses(self) -> dict[int, np.ndarray] | None:
+        return self.service.keyframe_poses()
+
+    def backend_stats(self) -> dict[str, Any] | None:
+        return self.service.backend_stats()
+
+    def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]:
+        return self.service.loop_summary(metres_per_unit)
+
+    def loop_stats(self) -> dict[str, Any]:
+        return self.service.loop_stats()
+
+    def timeline_rows(self) -> list[dict[str, Any]]:
+        return self.service.timeline_rows()
+
+    def worker_peak_rss_mb(self) -> float | None:
+        return None  # no worker: the pipeline's own peak_rss_mb covers the map
 
     def stats(self) -> dict[str, Any]:
         return {"mode": self.mode, "corrections_applied": self.applied}
@@ -336,7 +380,7 @@ class InlineMap:
         self.service.close()
 
 
-def open_map(cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None):
+def open_map(cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> MapHandle:
     """The pipeline's map: in a worker process (`backend.process`, the default) or on its own thread."""
     if cfg.backend.enabled and cfg.backend.process:
         from .map_process import MapProcess

@@ -21,16 +21,14 @@ import numpy as np
 
 from .config import Config, save_config
 from .errors import TrajectoryError
-from .mapping import current_rss_mb, peak_rss_mb
+from .mapping import MapHandle, current_rss_mb, peak_rss_mb
 from .data import open_sequence
 from .progress import track
 from .run_folder import attach_log_file, create_run_folder, write_csv, write_json
 from .trajectory import Trajectory, write_kitti, write_tum
 from .types import FactorBatch, Frame, FrontendStatus
-
 log = logging.getLogger("dinovo_slam.pipeline")
 
-FEEDBACK_FRACTION = 0.05  # backend/frontend disagreement (fraction of the compared path) that triggers feedback
 
 
 TIMELINE_COLUMNS = ("frame", "wall_s", "track_s", "map_wait_s", "rss_mb")  # timeline.csv, one row per frame
@@ -104,7 +102,6 @@ class Pipeline:
         self.timestamps: dict[int, float] = {}
         self.gt: dict[int, np.ndarray] = {}
         self.skipped: list[int] = []
-        self.feedbacks = 0
         self.count = 0  # frames tracked so far: the clock of the map worker's lag
         self.timeline: list[tuple] = []  # per frame: index, wall s, track s, wait for the map s, RSS MiB
         self._start_map_record()
@@ -135,11 +132,9 @@ class Pipeline:
 
         return build_frontend(self.cfg.frontend, self.sequence.intrinsics, self.device, self.cfg.runtime.seed)
 
-    def _open_map(self):
+    def _open_map(self) -> MapHandle:
         from .mapping import open_map
 
-        if self.cfg.backend.feedback and self.cfg.backend.process:
-            log.warning("backend.feedback needs backend.process=false (the backend runs in a worker process): off")
         return open_map(self.cfg, self.sequence.intrinsics, self.frontend.flow_estimator())
 
     def _apply_corrections(self, corrections) -> None:
@@ -151,8 +146,8 @@ class Pipeline:
 
     def _report_loops(self, metrics: dict[str, Any]) -> None:
         if self.map.loop_enabled:
-            metrics["loop_closures"] = self.map.call("loop_summary", metrics.get("sim3_scale"))
-            metrics["loop_stats"] = self.map.call("loop_stats")
+            metrics["loop_closures"] = self.map.loop_summary(metrics.get("sim3_scale"))
+            metrics["loop_stats"] = self.map.loop_stats()
 
     def _process_frames(self) -> None:
         try:
@@ -197,34 +192,10 @@ class Pipeline:
             return
         self.map.submit(batch, self.current_frame, self.count)
         self._record_map(batch)
-        if self.cfg.backend.feedback and self.map.backend is not None and not self.cfg.backend.asynchronous:
-            self._feed_back()
-
-    def _feed_back(self) -> None:
-        """Move the frontend's window to the backend's estimate when the two disagree by much.
-
-        Without loop closure they agree to a fraction of a percent and nothing happens; a large correction
-        (e.g. after a loop constraint) must reach the window, or the frontend would keep building on the
-        old estimate.
-        """
-        backend = self.map.backend
-        live = self.frontend.window_poses_wc()
-        common = [f for f in backend.frame_ids() if f in live]
-        if len(common) < 2:
-            return
-        ours = {f: live[f] for f in common}
-        theirs = backend.poses_wc(common)
-        centres = np.array([ours[f][:3, 3] for f in sorted(common)])
-        extent = float(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
-        worst = max(float(np.linalg.norm(ours[f][:3, 3] - theirs[f][:3, 3])) for f in common)
-        if extent > 0 and worst > FEEDBACK_FRACTION * extent:
-            log.info("backend correction of %.3f (window extent %.3f): moving the frontend window", worst, extent)
-            self.frontend.apply_correction(theirs)
-            self.feedbacks += 1
 
     def _finish_map(self) -> None:
         if self.cfg.backend.enabled and self.cfg.backend.final_refine > 0:
-            seconds = self.map.call("finish")
+            seconds = self.map.finish()
             log.info("final refinement of the map: %d Gauss-Newton iterations, %.1f s",
                      self.cfg.backend.final_refine, seconds)
 
@@ -233,7 +204,7 @@ class Pipeline:
         if not self.cfg.backend.enabled:
             return None
         try:
-            return self.map.call("keyframe_poses")
+            return self.map.keyframe_poses()
         except Exception as exc:  # noqa: BLE001 - fall back to the frontend's own estimate
             log.error("backend estimate unavailable (%s); using the frontend's poses", exc)
             return None
@@ -255,7 +226,6 @@ class Pipeline:
             metrics["error"] = self.error
         if self.skipped:
             metrics["skipped_frames"] = self.skipped
-        metrics["backend_feedbacks"] = self.feedbacks
         metrics["health"] = self._health_records()
         traj = None
         try:
@@ -289,10 +259,11 @@ class Pipeline:
         """The map's statistics; a map worker that died costs these, not the trajectory written after them."""
         metrics["map_worker"] = self.map.stats()
         try:
-            write_csv(self.run_dir / "map_timeline.csv", self.map.call("timeline_rows"))
-            metrics["backend_stats"] = self.map.call("backend_stats")
-            if self.map.mode == "process":
-                metrics["map_worker"]["peak_rss_mb"] = self.map.call("peak_rss_mb")
+            write_csv(self.run_dir / "map_timeline.csv", self.map.timeline_rows())
+            metrics["backend_stats"] = self.map.backend_stats()
+            worker_rss = self.map.worker_peak_rss_mb()
+            if worker_rss is not None:
+                metrics["map_worker"]["peak_rss_mb"] = worker_rss
         except Exception as exc:  # noqa: BLE001
             log.error("map statistics unavailable: %s", exc)
             metrics["map_error"] = f"{type(exc).__name__}: {exc}"
@@ -329,7 +300,7 @@ class Pipeline:
             return
         from .map_io import MAP_FILE, build_map, save_map, write_ply
 
-        est = self.map.call("full_estimate")
+        est = self.map.full_estimate()
         if est is None or est.points_w.shape[0] == 0:
             return
 
@@ -432,7 +403,7 @@ class Pipeline:
         self._reinitialisations = count
         if self.cfg.backend.enabled:
             self._apply_corrections(self.map.drain())  # corrections of the old segment, before it closes
-            self.map.call("new_segment")
+            self.map.new_segment()
 
     @staticmethod
     def _tracking_lost(status: FrontendStatus) -> dict[str, Any]:

@@ -9,13 +9,15 @@ from dinovo_slam.types import FlowEstimator, Intrinsics
 
 
 def build_loop_closer(cfg: LoopConfig, intrinsics: Intrinsics, seed: int = 0,
-                      solve_pose_graph: Callable | None = None, flow: FlowEstimator | None = None):
+                      solve_pose_graph: Callable | None = None, flow: FlowEstimator | None = None,
+                      min_weight: float = 0.05):
     """The pipeline's loop module: a LoopCloser (a do-nothing one when both detectors are off).
 
     `solve_pose_graph` (poses_wc, loop constraints) -> result with `poses_wc`, `scales`: the backend's Sim(3)
     pose graph (`dinovo_slam.backend.pose_graph.optimize_pose_graph`), handed in by the pipeline because
     loop/ never imports the backend. `flow`: the frontend's flow estimator for proximity edges (without one,
-    proximity loop closure is off, with a warning).
+    proximity loop closure is off, with a warning). `min_weight`: the backend's (`backend.min_weight`):
+    weaker observations are not in its map, so they give the detectors no depth and make no edge.
     """
     from .closer import LoopCloser
 
@@ -28,5 +30,5 @@ def build_loop_closer(cfg: LoopConfig, intrinsics: Intrinsics, seed: int = 0,
     elif cfg.proximity:
         from .proximity import ProximityDetector
 
-        proximity = ProximityDetector(cfg, intrinsics, flow)
-    return LoopCloser(cfg, intrinsics, solve_pose_graph, seed, proximity)
+        proximity = ProximityDetector(cfg, intrinsics, flow, min_weight)
+    return LoopCloser(cfg, intrinsics, solve_pose_graph, seed, proximity, min_weight)

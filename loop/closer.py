@@ -45,7 +45,6 @@ CorrectionHandler = Callable[[dict[int, np.ndarray], dict[int, np.ndarray]], Non
 LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a correction
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
 LOOP_TRANS_SIGMA_MIN = 0.05  # map units
-MIN_DEPTH_WEIGHT = 0.05  # observations weaker than this give no keypoint depth (the backend's min_weight)
 INCONSISTENT_FACTOR = 3.0
 LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree  # a kept loop whose error exceeds this times the plausibility bound is removed
 
@@ -76,8 +75,9 @@ class AcceptedLoop:
 
 class LoopCloser:
     def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, solve_pose_graph: Callable, seed: int = 0,
-                 proximity: Any = None) -> None:
+                 proximity: Any = None, min_weight: float = 0.05) -> None:
         self.cfg = cfg
+        self.min_weight = min_weight  # the backend's: weaker observations are not in the map, give no depth
         self.intrinsics = intrinsics
         self.solve_pose_graph = solve_pose_graph
         self.classical = (ClassicalDetector(cfg, intrinsics, Vocabulary.load(cfg.vocabulary), seed)
@@ -120,7 +120,7 @@ class LoopCloser:
     def observe_batch(self, batch: FactorBatch) -> None:
         if not self.enabled or (batch.num_edges == 0 and batch.new_patch_ids.size == 0):
             return
-        strong = batch.weight.min(axis=1) >= MIN_DEPTH_WEIGHT if batch.num_edges else np.zeros(0, bool)
+        strong = batch.weight.min(axis=1) >= self.min_weight if batch.num_edges else np.zeros(0, bool)
         for f in np.unique(batch.target_frame[strong]):
             m = strong & (batch.target_frame == f)
             self.obs[int(f)].append((batch.patch_ids[m], batch.target_xy[m]))
@@ -271,7 +271,7 @@ class LoopCloser:
         is solved again without them. Returns whether the new loop was applied.
         """
         t0 = time.perf_counter()
-        poses = backend.estimate().poses_wc
+        poses = backend.poses_wc(backend.frame_ids())  # the poses only: the map's points are not needed
         live = [l for l in self.loops if not l.removed]
         result = self.solve_pose_graph(poses, [l.constraint for l in live] + [c])
         bad = [l for l, r in zip(live, result.loop_residuals[:-1]) if r > LOOP_RESIDUAL_MAX]

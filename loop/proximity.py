@@ -43,8 +43,10 @@ class ProximityEdge:
 
 
 class ProximityDetector:
-    def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> None:
+    def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, flow: FlowEstimator | None = None,
+                 min_weight: float = 0.05) -> None:
         self.cfg = cfg
+        self.min_weight = min_weight  # the backend's: weaker edges would not be inserted
         self.intr = intrinsics
         self.flow = flow
         self.images: dict[int, np.ndarray] = {}
@@ -145,7 +147,7 @@ class ProximityDetector:
             if vis.sum() < MIN_VISIBLE:
                 continue
             got, w = self.flow(self.images[i], self.images[j], xy[vis], uv[vis])
-            ok = (w.min(axis=1) >= 0.05) & np.isfinite(got).all(1)
+            ok = (w.min(axis=1) >= self.min_weight) & np.isfinite(got).all(1)
             if ok.sum() < MIN_EDGES_PER_PAIR:
                 continue
             n = min(int(ok.sum()), budget)

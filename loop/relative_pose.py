@@ -20,6 +20,11 @@ SIGMA_FLOOR_PX = 0.5  # the pixel noise assumed is the inliers' robust residual 
 SIGMA_INFLATION = 2.0  # LK errors of neighbouring patches are correlated: the covariance of independent
 #                        pixels is too confident by about this factor in sigma
 JACOBIAN_STEP = 1e-6
+# floors of the covariance (added in quadrature): PnP on many points gives sigmas of micro-radians along some
+# axes, and such a factor makes iSAM2's linear systems too poorly conditioned to solve (measured on the city
+# tour: IndeterminantLinearSystem in every batch after the first proximity round)
+ROT_SIGMA_FLOOR = 1e-3  # rad
+TRANS_SIGMA_FLOOR = 2e-3  # of the median depth of the points
 
 
 @dataclass
@@ -90,4 +95,6 @@ def relative_pose(points_i: np.ndarray, pixels_j: np.ndarray, intrinsics: Intrin
     cov = _covariance(K, T_ij, P[inl], sigma)
     if not np.all(np.isfinite(cov)):
         return None
+    t_floor = TRANS_SIGMA_FLOOR * float(np.median(P[inl, 2]))
+    cov = cov + np.diag([ROT_SIGMA_FLOOR ** 2] * 3 + [t_floor ** 2] * 3)
     return RelativePose(T_ij, 0.5 * (cov + cov.T), int(inl.size), float(np.median(res)))

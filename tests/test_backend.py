@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 
 import gtsam
 import numpy as np
@@ -298,57 +297,6 @@ def test_reseed_moves_everything_and_keeps_factors(exact_sim):
     assert pid not in be.landmark_ids()
     with pytest.raises(ValueError, match="frame"):
         be.reseed({12345: np.eye(4)})
-
-
-# ---------------------------------------------------------------- asynchronous mode
-
-
-def test_async_equals_sync_and_loses_nothing(exact_sim):
-    sync, idx_sync = make(exact_sim)
-    be = IsamBackend(BackendConfig(asynchronous=True), exact_sim.intrinsics)
-    stop, reads = threading.Event(), []
-
-    def reader():
-        while not stop.is_set():
-            reads.append(len(be.estimate().point_ids))  # safe while work is queued
-
-    th = threading.Thread(target=reader)
-    th.start()
-    idx = [be.add(b) for b in exact_sim.batches]
-    be.flush()
-    stop.set()
-    th.join()
-    assert idx == idx_sync
-    assert be.stats()["factors"] == sync.stats()["factors"] == sum(len(i) for i in idx)
-    a, b = be.estimate(), sync.estimate()
-    assert a.poses_wc.keys() == b.poses_wc.keys()
-    for f in a.poses_wc:
-        assert np.allclose(a.poses_wc[f], b.poses_wc[f], atol=1e-9)
-    assert np.array_equal(a.point_ids, b.point_ids) and np.allclose(a.points_w, b.points_w, atol=1e-9)
-    assert reads and reads == sorted(reads)
-    be.close()
-    with pytest.raises(BackendError):
-        be.add(exact_sim.batches[0])
-
-
-def test_async_close_inserts_everything_queued(exact_sim):
-    be = IsamBackend(BackendConfig(asynchronous=True), exact_sim.intrinsics)
-    total = sum(len(be.add(b)) for b in exact_sim.batches)
-    be.close()
-    assert be.stats()["factors"] == total and be.stats()["queued"] == 0
-    assert len(be.frame_ids()) == len(exact_sim.frame_ids)
-
-
-def test_async_invalid_batch_raises_on_the_callers_thread(exact_sim):
-    with IsamBackend(BackendConfig(asynchronous=True), exact_sim.intrinsics) as be:
-        b = exact_sim.batches[0]
-        bad = FactorBatch(b.host, b.patch_ids, b.target_frame, b.target_xy, b.weight, b.new_patch_ids,
-                          b.new_patch_host, b.new_patch_xy, b.new_patch_inv_depth, b.new_patch_rgb, {})
-        with pytest.raises(ValueError, match="100"):
-            be.add(bad)
-        be.add(b)
-        be.flush()
-        assert be.has_frame(100)
 
 
 # ---------------------------------------------------------------- degenerate input

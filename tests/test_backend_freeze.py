@@ -1,5 +1,6 @@
-"""Freezing old landmarks (IsamBackend.freeze_before): bounded graph, nothing lost, points still move with
-their host frames (synthetic hand-over with known geometry, dinovo_slam.backend.simulate)."""
+"""Retiring old frames (IsamBackend.retire_before): iSAM2 keeps only the active region, nothing is lost, frozen
+points move with their host frames, and constraints to retired frames still act (synthetic hand-over with
+known geometry, dinovo_slam.backend.simulate)."""
 from __future__ import annotations
 
 import numpy as np
@@ -11,83 +12,106 @@ from dinovo_slam.config import BackendConfig
 
 from test_backend import single_edge_batch
 
+ACTIVE, EVERY = 15, 10
+
 
 @pytest.fixture(scope="module")
 def long_sim():
     return simulate_handover(60, 30, 6, pixel_noise=0.3, depth_range=(3.0, 12.0), step=0.4, seed=11)
 
 
-def feed(sim, active: int | None, every: int = 10) -> IsamBackend:
+def feed(sim, active: int | None, every: int = EVERY) -> IsamBackend:
     be = IsamBackend(BackendConfig(), sim.intrinsics)
     for k, b in enumerate(sim.batches):
         be.add(b)
         frames = be.frame_ids()
         if active is not None and k % every == 0 and len(frames) > active:
-            be.freeze_before(frames[-active])
+            be.retire_before(frames[-active])
     return be
 
 
-def test_freeze_keeps_every_point_and_bounds_the_graph(long_sim):
-    full, frozen = feed(long_sim, None), feed(long_sim, 15)
-    s_full, s_frozen = full.stats(), frozen.stats()
-    assert s_frozen["frozen_landmarks"] > 0.5 * len(full.landmark_ids())
-    # every landmark is still in the map, at a sensible place
-    assert frozen.landmark_ids() == full.landmark_ids()
-    est, ref = frozen.estimate(), full.estimate()
-    assert np.array_equal(est.point_ids, ref.point_ids)
+def test_retiring_keeps_every_frame_and_point_and_bounds_the_graph(long_sim):
+    full, small = feed(long_sim, None), feed(long_sim, ACTIVE)
+    s_full, s_small = full.stats(), small.stats()
+    assert s_small["retired_frames"] >= len(long_sim.frame_ids) - ACTIVE - EVERY
+    assert s_small["frames"] <= ACTIVE + EVERY  # iSAM2 holds the active region only
+    assert s_small["factors"] < 0.5 * s_full["factors"]
+    # every frame and landmark is still in the map, at a sensible place
+    assert small.frame_ids() == full.frame_ids()
+    assert small.landmark_ids() == full.landmark_ids()
+    est = small.estimate()
     truth = np.array([long_sim.points_w[int(p)] for p in est.point_ids])
     err = np.linalg.norm(est.points_w - truth, axis=1)
     spread = np.linalg.norm(truth - truth.mean(0), axis=1)  # the trivial map: every point at the centroid
     assert np.median(err) < 0.5 * np.median(spread)
-    # the optimised graph holds the active region and a pose chain: far fewer factors than the full one
-    assert s_frozen["factors"] < 0.5 * s_full["factors"]
-    assert s_frozen["chain_factors"] >= s_frozen["frames"] - 15 - 10  # all but the active ones (last freeze)
+    path = np.array([long_sim.poses_wc[f][:3, 3] for f in long_sim.frame_ids])
+    pos_err = max(np.linalg.norm(est.poses_wc[f][:3, 3] - long_sim.poses_wc[f][:3, 3]) for f in est.poses_wc)
+    assert pos_err < 0.1 * float(np.linalg.norm(path[-1] - path[0]))  # the constant-position baseline: 100 %
 
 
-def test_frozen_points_do_not_move_when_frozen_and_follow_their_host(long_sim):
+def test_retired_frames_and_frozen_points_move_with_a_reseed(long_sim):
     be = feed(long_sim, None)
-    be.refine(2)  # converged: the chain's measurements are then the optimum the removed factors held
+    be.refine(2)
     before = be.estimate()
     frames = be.frame_ids()
-    n = be.freeze_before(frames[-15])
-    assert n > 0
+    assert be.retire_before(frames[-ACTIVE]) == len(frames) - ACTIVE
     after = be.estimate()
     assert np.array_equal(before.point_ids, after.point_ids)
-    moved = np.linalg.norm(after.points_w - before.points_w, axis=1)
     is_frozen = be.is_frozen(before.point_ids)
-    assert is_frozen.sum() == n
-    # the chain holds the old frames where they were; the newest re-balance a little (the removed factors'
-    # pull on them is gone): below 0.2 % of the distance driven
-    assert moved[is_frozen].max() < 5e-3
-    assert moved.max() < 2e-3 * np.linalg.norm(long_sim.poses_wc[frames[-1]][:3, 3])
-    frozen = np.array(before.point_ids)[is_frozen]
-    # a Sim(3) re-seed moves and scales a frozen point with its host frame
-    pid = int(frozen[0])
-    host = be._frozen[pid][0]
-    T_old = be.pose_wc(host)
-    p_old = be.point_w(pid)
+    assert is_frozen.sum() > 0.5 * is_frozen.size
+    moved = np.linalg.norm(after.points_w - before.points_w, axis=1)
+    assert moved[is_frozen].max() < 1e-9  # frozen where they were
+    driven = np.linalg.norm(long_sim.poses_wc[frames[-1]][:3, 3])
+    assert moved.max() < 5e-3 * driven  # the active region re-balances a little (its old observations left)
+    # a Sim(3) re-seed moves retired frames exactly, and frozen points with them, scaled
+    pid = int(np.array(before.point_ids)[is_frozen][0])
+    host = int(next(f for f in frames if be.is_retired(f) and pid in set(be._frozen_by_host[f][0].tolist())))
+    T_old, p_old = be.pose_wc(host), be.point_w(pid)
     shift = np.eye(4)
     shift[:3, 3] = (1.0, -2.0, 0.5)
     be.reseed({f: shift @ be.pose_wc(f) for f in frames}, {f: 1.5 for f in frames})
-    T_now = be.pose_wc(host)  # the re-seeded map re-converges (the scale prior pulls back): where it is now
-    assert np.linalg.norm(T_now[:3, 3] - T_old[:3, 3]) > 1.0
-    p_c_old = (p_old - T_old[:3, 3]) @ T_old[:3, :3]
-    assert np.allclose(be.point_w(pid), T_now[:3, :3] @ (1.5 * p_c_old) + T_now[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(be.pose_wc(host), shift @ T_old, atol=1e-12)
+    p_c = (p_old - T_old[:3, 3]) @ T_old[:3, :3]
+    np.testing.assert_allclose(be.point_w(pid), (shift @ T_old)[:3, :3] @ (1.5 * p_c) + (shift @ T_old)[:3, 3],
+                               atol=1e-9)
 
 
-def test_an_edge_to_a_frozen_landmark_is_skipped_and_counted(long_sim):
-    be = feed(long_sim, 15)
+def test_edges_to_frozen_landmarks_and_retired_frames_are_skipped_and_counted(long_sim):
+    be = feed(long_sim, ACTIVE)
     ids = be.landmark_ids()
     pid = next(p for p, f in zip(ids, be.is_frozen(ids)) if f)
-    host = be._frozen[pid][0]
-    newest = be.frame_ids()[-1]
+    host = be._frozen_host[pid]
+    frames = be.frame_ids()
+    newest, oldest = frames[-1], frames[0]
+    s0 = be.stats()
     be.add(single_edge_batch(pid, host, newest, (100.0, 100.0)))
-    assert be.stats()["edges_to_frozen"] == 1
-    assert be.is_frozen([pid]).all()
+    assert be.stats()["edges_to_frozen"] == s0["edges_to_frozen"] + 1 and be.is_frozen([pid]).all()
+    live = next(p for p, f in zip(ids, be.is_frozen(ids)) if not f)
+    s0 = be.stats()
+    be.add(single_edge_batch(live, be._landmarks[live][0], oldest, (100.0, 100.0)))  # a retired target
+    s1 = be.stats()
+    assert s1["edges_to_retired"] == s0["edges_to_retired"] + 1 and s1["factors"] == s0["factors"]
 
 
-def test_freezing_nothing_changes_nothing(long_sim):
+def test_a_constraint_to_a_retired_frame_moves_the_active_one(long_sim):
+    be = feed(long_sim, ACTIVE)
+    frames = be.frame_ids()
+    i, j = frames[0], frames[-1]
+    assert be.is_retired(i) and not be.is_retired(j)
+    T_i, T_j = be.pose_wc(i), be.pose_wc(j)
+    wanted = np.linalg.inv(T_i) @ T_j
+    wanted[:3, 3] += (0.3, 0.0, 0.0)  # frame j 0.3 further along x in frame i
+    be.add_pose_constraint(i, j, wanted, (1e-4, 1e-4))
+    got = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    np.testing.assert_allclose(be.pose_wc(i), T_i)  # the retired end stays
+    # the active end moves most of the way (the window's anchors and data resist)
+    assert np.linalg.norm(got[:3, 3] - wanted[:3, 3]) < 0.5 * 0.3
+    with pytest.raises(ValueError, match="both frames are retired"):
+        be.add_pose_constraint(frames[0], frames[1], np.eye(4), (0.1, 0.1))
+
+
+def test_retiring_nothing_changes_nothing(long_sim):
     be = feed(long_sim, None)
     n_factors = be.stats()["factors"]
-    assert be.freeze_before(be.frame_ids()[0]) == 0
-    assert be.stats()["factors"] == n_factors
+    assert be.retire_before(be.frame_ids()[0]) == 0
+    assert be.stats()["factors"] == n_factors and be.stats()["retired_frames"] == 0
