@@ -132,7 +132,7 @@ def plot(frames: dict, batches: dict, path: Path, title: str) -> None:
     if batches:
         ax[1].semilogy(batches["frame"], np.maximum(batches["isam_update_max_s"], 1e-4), ".", ms=2, label="iSAM2 update")
         for key, mk in (("freeze_s", "v"), ("proximity_s", "^"), ("correction_s", "s")):
-            m = batches[key] > 0
+            m = batches[key] > 1e-3  # the rows where it ran (a skipped step still times a few microseconds)
             ax[1].semilogy(batches["frame"][m], batches[key][m], mk, ms=4, label=key[:-2])
         ax[1].set_ylabel("s")
         ax[1].legend(loc="upper left", fontsize=8)
