@@ -501,7 +501,16 @@ class IsamBackend:
                 self._h_slot[np.asarray(op.handles, dtype=np.int64)] = list(result.getNewFactorsIndices())
             self._num_factors += len(op.handles) - int(hs.size)
             unused = list(result.getUnusedKeys())
-        for k in unused:
+        self._drop_variables(unused)
+        for f in old:
+            self._retired[f] = poses[f]
+            if f in self._frames:  # pragma: no cover - every factor of a retired frame was removed
+                log.warning("retire: frame %d still has factors in iSAM2", f)
+        self._record(op.record, time.perf_counter() - t0, len(op.handles))
+
+    def _drop_variables(self, keys: Iterable[int]) -> None:
+        """iSAM2 side: these variables left the graph (their last factor was removed)."""
+        for k in keys:
             c, idx = _symbol(k)
             if c == _X_CHR:
                 self._frames.discard(idx)
@@ -511,11 +520,6 @@ class IsamBackend:
                 self._lm_prior.pop(idx, None)
             if self._initial.exists(k):
                 self._initial.erase(k)
-        for f in old:
-            self._retired[f] = poses[f]
-            if f in self._frames:  # pragma: no cover - every factor of a retired frame was removed
-                log.warning("retire: frame %d still has factors in iSAM2", f)
-        self._record(op.record, time.perf_counter() - t0, len(op.handles))
 
     def _frozen_points(self, poses: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ids, world points and colours of the frozen landmarks, placed by their hosts' poses in `poses`."""
@@ -788,8 +792,8 @@ class IsamBackend:
         to_host = finite & (tgt == host)
         strong = finite & (wmin >= cfg.min_weight) & (wmin > 0.0)
         keep = strong & ~to_host
-        if self._retired:  # a retired frame takes no new factors (retire_before)
-            gone = np.fromiter(self._retired, np.int64, len(self._retired))
+        gone = [f for f in referenced if f in self._retired]  # a retired frame takes no new factors
+        if gone:
             retired = np.isin(host, gone) | np.isin(tgt, gone)
             self._counts["edges_to_retired"] += int((keep & retired).sum())
             keep &= ~retired
@@ -1070,16 +1074,7 @@ class IsamBackend:
             unused = [X(f) for f in before if f in self._frames and not present.exists(X(f))]
             unused += [L(p) for p in self._landmarks if not present.exists(L(p))]
         removed = set(hs.tolist())
-        for k in unused:
-            c, idx = _symbol(k)
-            if c == _X_CHR:
-                self._frames.discard(idx)
-                self._frame_prior.pop(idx, None)
-            else:
-                self._landmarks.pop(idx, None)
-                self._lm_prior.pop(idx, None)
-            if self._initial.exists(k):
-                self._initial.erase(k)
+        self._drop_variables(unused)
         for f in [f for f, (h, _) in self._frame_prior.items() if h in removed]:
             del self._frame_prior[f]
         for p in [p for p, h in self._lm_prior.items() if h in removed]:
@@ -1089,7 +1084,7 @@ class IsamBackend:
     def _rebuild(self, values: gtsam.Values, replace: Mapping[int, object], kind: str,
                  extra: Mapping[int, object] | None = None) -> None:
         """A new iSAM2 holding every factor the old one held (priors in `replace` swapped) and the planned
-        factors `extra` (handle -> factor, not yet in iSAM2), from `values`; the newest frames at the root.
+        factors `extra` (handle -> factor, not yet in iSAM2), from `values`.
 
         Should the batch solve throw on a landmark (e.g. one a Sim(3) re-seed left without a usable
         observation), that landmark's factors are left out (recorded in `failures`) and the rebuild is

@@ -109,7 +109,6 @@ class BackendConfig(Section):
                               "apply corrections when they arrive (live cameras; not deterministic)")
 
 
-
 class LoopConfig(Section):
     proximity: bool = False
     classical: bool = False

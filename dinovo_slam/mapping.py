@@ -115,7 +115,6 @@ class MapService:
         self._before: dict[int, np.ndarray] | None = None
         self._after: dict[int, np.ndarray] | None = None
         self._loops_in_batch = 0
-        self.freeze_times: list[tuple[int, int, float]] = []  # (newest frame, frames retired, seconds)
         self.timeline: list[dict[str, Any]] = []  # per batch (_record_timeline)
 
     # --- construction ---------------------------------------------------------------------------------
@@ -164,7 +163,7 @@ class MapService:
         self.backend.add(batch)
         self._check_finite(batch, frame)
         t_add = time.perf_counter()
-        self._freeze_old_landmarks()
+        self._retire_old_keyframes()
         t_freeze = time.perf_counter()
         self.loop.observe_batch(batch)
         self._before = self._after = None
@@ -200,17 +199,15 @@ class MapService:
             frozen=stats["frozen_landmarks"], retired=stats["retired_frames"], factors=stats["factors"],
             rss_mb=round(current_rss_mb(), 1)))
 
-    def _freeze_old_landmarks(self) -> None:
+    def _retire_old_keyframes(self) -> None:
         """Every `freeze_every` batches, keyframes older than the newest `active_keyframes` leave iSAM2 with
         their landmarks (IsamBackend.retire_before): iSAM2's cost stays bounded on long drives."""
         b = self.cfg.backend
         if b.active_keyframes <= 0 or self._batches % b.freeze_every:
             return
         frames = self.backend.frame_ids()
-        if len(frames) > b.active_keyframes:
-            t0 = time.perf_counter()
-            n = self.backend.retire_before(frames[-b.active_keyframes])
-            self.freeze_times.append((frames[-1], n, time.perf_counter() - t0))
+        if len(frames) > b.active_keyframes:  # its time is in the timeline (freeze_s)
+            self.backend.retire_before(frames[-b.active_keyframes])
 
     def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> None:
         if self._before is None:  # several corrections after one batch: from before the first to after the last
