@@ -160,6 +160,7 @@ class MapProcess:
         self.applied_log: list[dict[str, Any]] = []
         self.waits: list[tuple[int, float]] = []  # (frame count, seconds) the frontend waited
         self.final_wait_s = 0.0
+        self._blocked_s = 0.0  # since the last take_blocked_s: the waits of `due`, not its message pumping
         kind, value = self._get_start()
         if kind == "fatal":
             self._proc.join(timeout=10)
@@ -231,7 +232,13 @@ class MapProcess:
                 t0 = time.perf_counter()
                 self._pump_until(lambda: seq in self._acks)
                 self.waits.append((count, time.perf_counter() - t0))
+                self._blocked_s += self.waits[-1][1]
             out += self._take(count)
+        return out
+
+    def take_blocked_s(self) -> float:
+        """Seconds the frontend waited for the worker since the last call (the timeline's map_wait_s)."""
+        out, self._blocked_s = self._blocked_s, 0.0
         return out
 
     def drain(self) -> list[Correction]:

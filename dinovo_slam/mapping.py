@@ -298,6 +298,7 @@ class MapHandle(Protocol):
     def submit(self, batch: FactorBatch, frame: int | None, count: int) -> None: ...
     def due(self, count: int) -> list[Correction]: ...
     def drain(self) -> list[Correction]: ...
+    def take_blocked_s(self) -> float: ...
     def finish(self) -> float: ...
     def new_segment(self) -> None: ...
     def estimate(self) -> Estimate | None: ...
@@ -322,14 +323,22 @@ class InlineMap:
         self.loop_enabled = self.service.loop_enabled
         self._due: list[Correction] = []
         self.applied = 0
+        self._blocked_s = 0.0  # inline, the frontend is blocked for every map update it submits
 
     def observe_frame(self, index: int, gray: np.ndarray) -> None:
         self.service.observe_frame(index, gray)
 
     def submit(self, batch: FactorBatch, frame: int | None, count: int) -> None:
+        t0 = time.perf_counter()
         c = self.service.add_batch(batch, frame, self.applied)
+        self._blocked_s += time.perf_counter() - t0
         if c is not None:
             self._due.append(c)
+
+    def take_blocked_s(self) -> float:
+        """Seconds the frontend was blocked on the map since the last call (the timeline's map_wait_s)."""
+        out, self._blocked_s = self._blocked_s, 0.0
+        return out
 
     def due(self, count: int) -> list[Correction]:
         """Corrections the frontend must apply now (inline: every one made so far)."""

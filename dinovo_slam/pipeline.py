@@ -179,10 +179,8 @@ class Pipeline:
         self._sample_health(frame.index)
         self.viewer.on_frame(frame, self.frontend, self.map if self.cfg.backend.enabled else None)
         self._hand_over(batch)
-        t0 = time.perf_counter()
-        due = self.map.due(self.count)
-        t_wait = time.perf_counter() - t0
-        self._apply_corrections(due)
+        self._apply_corrections(self.map.due(self.count))
+        t_wait = self.map.take_blocked_s()
         self._follow_reinitialisation()
         self.timeline.append((frame.index, round(time.perf_counter() - self.t_start, 4), round(t_track, 5),
                               round(t_wait, 5), round(current_rss_mb(), 1)))

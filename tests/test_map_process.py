@@ -58,7 +58,7 @@ def test_lag_zero_never_waits_for_the_worker(drive150: Path, tmp_path: Path) -> 
     # the timelines of both processes (benchmarks/long_run.py reads them)
     frames = np.genfromtxt(res.run_dir / "timeline.csv", delimiter=",", names=True)
     assert frames.size == 60 and (frames["rss_mb"] > 0).all() and (np.diff(frames["wall_s"]) >= 0).all()
-    assert frames["map_wait_s"].max() < 1e-3  # lag 0: the frontend never waited
+    assert (frames["map_wait_s"] == 0).all()  # lag 0: the frontend never waited (message pumping is not a wait)
     batches = np.genfromtxt(res.run_dir / "map_timeline.csv", delimiter=",", names=True)
     assert batches.size >= 30 and (batches["rss_mb"] > 0).all() and (batches["factors"] > 0).all()
 
