@@ -213,6 +213,16 @@ class IsamBackend:
         self._frozen_host: dict[int, int] = {}  # patch id -> host frame
         self._frozen_by_host: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._anchors: dict[int, int] = {}  # frame -> handle of the prior that holds it after a retirement
+        # the Sim(3) pose graph of the retired map (loop corrections): each retired frame's relative Sim(3) to
+        # its successor, measured when it retired, in original units (the structure scales a correction
+        # applies are accumulated per frame in _scale), so that a correction never bakes the previous one in
+        self._retired_edges: dict[int, tuple[int, np.ndarray]] = {}  # frame a -> (successor b, M_ab)
+        self._scale: dict[int, float] = {}  # frame -> product of the re-seeds' structure scales (default 1)
+        # pose constraints, for retirement and re-seeds: handle -> (frame i, frame j, T_ij, noise) of a
+        # BetweenFactorPose3 between two frames in iSAM2, or handle -> (retired frame r, key frame k, T_rk,
+        # noise) of the prior it became on k (re-centred on r's pose whenever a re-seed moves r)
+        self._between: dict[int, tuple[int, int, np.ndarray, np.ndarray, bool]] = {}  # ... T_ij, cov, robust
+        self._con_priors: dict[int, tuple[int, int, np.ndarray, object]] = {}
         self.records: list[UpdateRecord] = []
         self.failures: list[dict] = []
         self._num_factors = 0
@@ -261,27 +271,49 @@ class IsamBackend:
             if fi in self._retired and fj in self._retired:
                 raise ValueError(f"add_pose_constraint({fi}, {fj}): both frames are retired (out of iSAM2)")
             T = F.checked_pose(T_ij, f"add_pose_constraint({fi}, {fj}): T_ij")
-            cov = F.between_covariance(sigmas)
-            key, prior = None, None
-            if fi in self._retired:  # the old end is fixed: a prior on the new end, same local covariance
-                key, prior = X(fj), self._retired[fi] @ T
-            elif fj in self._retired:  # a prior on frame i, the covariance moved to i's tangent space
-                Ad = gtsam.Pose3(T).AdjointMap()
-                cov = Ad @ cov @ Ad.T
-                key, prior = X(fi), self._retired[fj] @ np.linalg.inv(T)
-            noise = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
-            if robust and self._kernel is not None:
-                noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
-            factor = (gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise) if key is None
-                      else gtsam.PriorFactorPose3(key, F.pose3(prior), noise))
-            checked.append((fi, fj, key, factor))
-        for fi, fj, key, factor in checked:  # validated all before planning any
-            if key is None:
-                self._new_handle(op, factor, X(fi), X(fj))
-            else:
-                self._new_handle(op, factor, key)
+            checked.append((fi, fj, T, F.between_covariance(sigmas), bool(robust)))
+        for fi, fj, T, cov, robust in checked:  # validated all before planning any
+            self._plan_constraint(op, fi, fj, T, cov, robust, self._retired)
         self._counts["pose_constraints"] += len(checked)
         return op
+
+    def _plan_constraint(self, op: _Op, fi: int, fj: int, T: np.ndarray, cov: np.ndarray, robust: bool,
+                         fixed: Mapping[int, np.ndarray]) -> int:
+        """A pose constraint T_ij: a BetweenFactorPose3, or, when one end is in `fixed` (retired or
+        retiring, with its pose), a prior on the other end with the same information."""
+        if fj in fixed:  # written from the fixed end: the covariance moved to i's tangent space
+            Ad = gtsam.Pose3(T).AdjointMap()
+            cov, (fi, fj), T = Ad @ cov @ Ad.T, (fj, fi), np.linalg.inv(T)
+        noise = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
+        if robust and self._kernel is not None:
+            noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
+        if fi in fixed:
+            h = self._new_handle(op, gtsam.PriorFactorPose3(X(fj), F.pose3(fixed[fi] @ T), noise), X(fj))
+            self._con_priors[h] = (fi, fj, T, noise)
+        else:
+            h = self._new_handle(op, gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), noise), X(fi), X(fj))
+            self._between[h] = (fi, fj, T, cov, robust)
+        return h
+
+    def _constraint_priors_at(self) -> dict[int, object]:
+        """The priors that pose constraints to retired frames became, re-centred on the retired poses."""
+        return {h: gtsam.PriorFactorPose3(X(k), F.pose3(self._retired[r] @ T), noise)
+                for h, (r, k, T, noise) in self._con_priors.items() if self._h_live[h]}
+
+    def pose_graph_edges(self) -> dict[tuple[int, int], np.ndarray]:
+        """The retired map's edges for a Sim(3) loop correction: (a, b) -> the relative Sim(3) S_a^-1 S_b in
+        the units of the current estimate (each frame's structure at its present scale), from what was
+        measured when a retired. A pose graph that uses these for the retired frames, and the current
+        estimate only for the active ones, re-solves the old map from its data at every correction."""
+        with self._lock:
+            out = {}
+            for a, (b, M) in self._retired_edges.items():
+                ca, cb = self._scale.get(a, 1.0), self._scale.get(b, 1.0)
+                E = M.copy()
+                E[:3, :3] *= ca / cb
+                E[:3, 3] *= ca
+                out[(a, b)] = E
+            return out
 
     def remove_factors(self, indices: Iterable[int]) -> None:
         """Remove factors by the indices `add` / `add_pose_constraint` returned (one iSAM2 update).
@@ -347,9 +379,12 @@ class IsamBackend:
             for f in list(self._retired):
                 if f in new_poses:
                     self._retired[f] = new_poses[f]
+            for f, s in scales.items():
+                self._scale[int(f)] = self._scale.get(int(f), 1.0) * float(s)
             for host, (ids, p_c, rgb) in list(self._frozen_by_host.items()):
                 if host in scales:
                     self._frozen_by_host[host] = (ids, p_c * float(scales[host]), rgb)
+            replace.update(self._constraint_priors_at())
             with self._plan_lock:  # after the retired poses moved: a constraint to one becomes a prior there
                 cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
@@ -433,6 +468,13 @@ class IsamBackend:
             op = _Op("factors", f"retire {len(old)} frames before {b}", values=gtsam.Values(), record="retire")
             anchors = {f: self._new_handle(op, F.gauge_prior(X(f), poses[f]), X(f)) for f in stay[:ANCHOR_FRAMES]
                        if f not in self._anchors}
+            # a pose constraint between a retiring frame and one that stays becomes a prior on the latter
+            retiring = {f: poses[f] for f in old}
+            kept = [(h, self._between[h]) for h in sorted(remove) if h in self._between]
+            for h, (fi, fj, T, cov, robust) in kept:
+                if (fi in retiring) != (fj in retiring):
+                    self._plan_constraint(op, fi, fj, T, cov, robust, retiring)
+            self._record_retired_edges(old, stay[0], poses)
             self._finish_plan(op)
             self._forget(sorted(remove))
             for pid in freeze:
@@ -451,6 +493,16 @@ class IsamBackend:
             self._counts["frames_retired"] += len(old)
             self._counts["factors_removed"] += len(remove)
             return len(old)
+
+    def _record_retired_edges(self, old: list[int], first_staying: int, poses: Mapping[int, np.ndarray]) -> None:
+        """Each retiring frame's relative Sim(3) to its successor, in original units (see _retired_edges)."""
+        chain = [*old, first_staying]
+        for a, b in zip(chain[:-1], chain[1:]):
+            ca, cb = self._scale.get(a, 1.0), self._scale.get(b, 1.0)
+            M = np.linalg.inv(poses[a]) @ poses[b]
+            M[:3, :3] *= cb / ca
+            M[:3, 3] /= ca
+            self._retired_edges[a] = (b, M)
 
     def _add_frozen(self, host: int, ids: np.ndarray, p_c: np.ndarray, rgb: np.ndarray) -> None:
         if host in self._frozen_by_host:
@@ -728,6 +780,8 @@ class IsamBackend:
             if not self._h_live[h]:
                 continue
             self._h_live[h] = False
+            self._between.pop(h, None)
+            self._con_priors.pop(h, None)
             for k in self._h_keys[h]:
                 k = int(k)
                 if not k:

@@ -35,12 +35,14 @@ class PoseGraphSigmas:
     loop_trans: float = 0.05
     loop_scale: float = 0.01
     loop_huber_k: float = 3.0  # in sigmas
+    free_scale: float = 1.0  # log-scale sigma of a loop that does not measure scale (a PnP pose)
 
     def odom(self) -> np.ndarray:
         return np.array([self.odom_rot] * 3 + [self.odom_trans] * 3 + [self.odom_scale])
 
-    def loop(self) -> np.ndarray:
-        return np.array([self.loop_rot] * 3 + [self.loop_trans] * 3 + [self.loop_scale])
+    def loop(self, measures_scale: bool = True) -> np.ndarray:
+        return np.array([self.loop_rot] * 3 + [self.loop_trans] * 3
+                        + [self.loop_scale if measures_scale else self.free_scale])
 
 
 @dataclass
@@ -80,11 +82,15 @@ def constraint_matrix(c: LoopConstraint) -> np.ndarray:
 
 def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[LoopConstraint],
                         sigmas: PoseGraphSigmas | None = None,
-                        extra_edges: Sequence[tuple[int, int, np.ndarray]] = ()) -> PoseGraphResult:
+                        extra_edges: Sequence[tuple[int, int, np.ndarray]] = (),
+                        measured: Mapping[tuple[int, int], np.ndarray] | None = None) -> PoseGraphResult:
     """Solve the Sim(3) pose graph: odometry edges from `poses_wc` (consecutive frame ids), loop edges.
 
     `extra_edges`: more odometry-like edges (i, j, 4x4 relative Sim(3)) with odometry sigmas.
-    ValueError if a loop names a frame not in `poses_wc`.
+    `measured`: (a, b) -> relative Sim(3) S_a^-1 S_b that replaces the odometry the estimate implies
+    between consecutive frames a, b (the retired map's own measurements: `IsamBackend.pose_graph_edges`);
+    pairs that are not consecutive are added as odometry-like edges. ValueError if a loop or a measured
+    edge names a frame not in `poses_wc`.
     """
     sig = sigmas or PoseGraphSigmas()
     frames = sorted(int(f) for f in poses_wc)
@@ -94,6 +100,10 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
     for c in loops:
         if c.frame_i not in known or c.frame_j not in known:
             raise ValueError(f"loop {c.frame_i}-{c.frame_j}: frame not in the pose graph")
+    measured = {(int(a), int(b)): np.asarray(M, float) for (a, b), M in (measured or {}).items()}
+    for a, b in measured:
+        if a not in known or b not in known:
+            raise ValueError(f"measured edge {a}-{b}: frame not in the pose graph")
     T = {f: np.asarray(poses_wc[f], float) for f in frames}
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
@@ -102,17 +112,22 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
     graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), to_similarity3(T[frames[0]]),
                                            gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
     odom_noise = gtsam.noiseModel.Diagonal.Sigmas(sig.odom())
-    for a, b in zip(frames[:-1], frames[1:]):
-        rel = np.linalg.inv(T[a]) @ T[b]
+    consecutive = list(zip(frames[:-1], frames[1:]))
+    for a, b in consecutive:
+        rel = measured.get((a, b))
+        if rel is None:
+            rel = np.linalg.inv(T[a]) @ T[b]
         graph.add(gtsam.BetweenFactorSimilarity3(SYM(a), SYM(b), to_similarity3(rel), odom_noise))
-    for a, b, rel in extra_edges:
+    extra = [(a, b, M) for (a, b), M in measured.items() if (a, b) not in set(consecutive)]
+    for a, b, rel in [*extra_edges, *extra]:
         graph.add(gtsam.BetweenFactorSimilarity3(SYM(int(a)), SYM(int(b)), to_similarity3(rel), odom_noise))
-    loop_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(sig.loop_huber_k),
-                                                gtsam.noiseModel.Diagonal.Sigmas(sig.loop()))
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(sig.loop_huber_k)
+    loop_noise = {m: gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig.loop(m)))
+                  for m in (True, False)}
     loop_factors = []
     for c in loops:
         fac = gtsam.BetweenFactorSimilarity3(SYM(c.frame_i), SYM(c.frame_j),
-                                             to_similarity3(constraint_matrix(c)), loop_noise)
+                                             to_similarity3(constraint_matrix(c)), loop_noise[c.measures_scale])
         graph.add(fac)
         loop_factors.append(fac)
     params = gtsam.LevenbergMarquardtParams()
@@ -127,11 +142,11 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
         P = np.eye(4)
         P[:3, :3], P[:3, 3] = M[:3, :3] / s, M[:3, 3]
         poses[f], scales[f] = P, s
-    white = gtsam.noiseModel.Diagonal.Sigmas(sig.loop())
+    white = {m: gtsam.noiseModel.Diagonal.Sigmas(sig.loop(m)) for m in (True, False)}
     residuals = []
-    for fac in loop_factors:
+    for c, fac in zip(loops, loop_factors):
         Si, Sj = result.atSimilarity3(fac.keys()[0]), result.atSimilarity3(fac.keys()[1])
         err = fac.measured().localCoordinates(Si.between(Sj))
-        residuals.append(float(np.linalg.norm(white.whiten(err))))
+        residuals.append(float(np.linalg.norm(white[c.measures_scale].whiten(err))))
     return PoseGraphResult(poses, scales, float(before), float(graph.error(result)), int(opt.iterations()),
                            residuals)

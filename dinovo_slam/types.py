@@ -104,6 +104,7 @@ class LoopConstraint:
     scale: float
     inliers: int
     source: str  # "proximity" | "classical"
+    measures_scale: bool = True  # False for a PnP pose (proximity): the pose graph leaves the scale ratio free
 
 
 class FlowEstimator(Protocol):

@@ -46,6 +46,7 @@ LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a 
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
 LOOP_TRANS_SIGMA_MIN = 0.05  # map units
 INCONSISTENT_FACTOR = 3.0
+RETIRED_LINK_CORRECT = 0.05  # map units: proximity pairs to retired frames that disagree more correct the map
 LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree  # a kept loop whose error exceeds this times the plausibility bound is removed
 
 
@@ -91,6 +92,7 @@ class LoopCloser:
         self._backend = None
         self._archived: list[AcceptedLoop] = []
         self.loops: list[AcceptedLoop] = []
+        self.retired_links: list[LoopConstraint] = []  # proximity pairs to retired frames: pose-graph edges
         self.rejected: list[dict[str, Any]] = []
         self.timings: dict[str, list[float]] = defaultdict(list)
         self._since_loop = 10**9
@@ -162,6 +164,7 @@ class LoopCloser:
             self.frozen_hosts.clear()
             self._archived += self.loops  # they belong to the finished map
             self.loops = []
+            self.retired_links = []
             if self.classical is not None:
                 self.classical.clear_database()
             if self.proximity is not None:
@@ -205,6 +208,11 @@ class LoopCloser:
             t0 = time.perf_counter()
             self.proximity.run(backend, self.processed, self.hosted)
             self.timings["proximity"].append(time.perf_counter() - t0)
+            proposals = self.proximity.take_proposals()
+            if proposals:
+                t0 = time.perf_counter()
+                self._link_to_retired(backend, on_correction, proposals)
+                self.timings["retired_links"].append(time.perf_counter() - t0)
 
     def _try_classical(self, backend, on_correction: CorrectionHandler | None, old: int, new: int,
                        score: float) -> bool:
@@ -272,9 +280,11 @@ class LoopCloser:
         """
         t0 = time.perf_counter()
         poses = backend.poses_wc(backend.frame_ids())  # the poses only: the map's points are not needed
+        measured = backend.pose_graph_edges()  # the retired map's own relative poses, if frames retired
         live = [l for l in self.loops if not l.removed]
-        result = self.solve_pose_graph(poses, [l.constraint for l in live] + [c])
-        bad = [l for l, r in zip(live, result.loop_residuals[:-1]) if r > LOOP_RESIDUAL_MAX]
+        result = self.solve_pose_graph(poses, [l.constraint for l in live] + self.retired_links + [c],
+                                       measured=measured)
+        bad = [l for l, r in zip(live, result.loop_residuals[:len(live)]) if r > LOOP_RESIDUAL_MAX]
         if result.loop_residuals[-1] > LOOP_RESIDUAL_MAX or bad:
             bad = bad or live  # the new loop cannot be satisfied together with the kept ones
             if any(l.constraint.inliers >= c.inliers for l in bad):
@@ -287,7 +297,8 @@ class LoopCloser:
             for l in bad:
                 self._remove(backend, l, f"conflicts with the better loop {c.frame_i}-{c.frame_j}")
             live = [l for l in self.loops if not l.removed]
-            result = self.solve_pose_graph(poses, [l.constraint for l in live] + [c])
+            result = self.solve_pose_graph(poses, [l.constraint for l in live] + self.retired_links + [c],
+                                           measured=measured)
         self.timings["pose_graph"].append(time.perf_counter() - t0)
         T_new = result.poses_wc[c.frame_j]
         moved = float(np.linalg.norm(T_new[:3, 3] - poses[c.frame_j][:3, 3]))
@@ -306,6 +317,45 @@ class LoopCloser:
             on_correction(poses, backend.poses_wc(sorted(poses)))
         self._check_loops(backend)
         return True
+
+    def _link_to_retired(self, backend, on_correction: CorrectionHandler | None, proposals: list) -> None:
+        """Proximity pairs whose old frame is retired (out of iSAM2, moved only by the pose graph). A prior
+        on the new frame alone would bend the active region onto the old map and leave the old map as it
+        is; so when the pairs disagree with the map beyond what a prior absorbs, they join the Sim(3) pose
+        graph as loop edges (scale left free: PnP does not measure it) and the map is corrected as for a
+        classical loop. Every such pair stays in later pose graphs, where it keeps the old map in place."""
+        poses = backend.poses_wc(sorted({f for c, _, _ in proposals for f in (c.frame_i, c.frame_j)}))
+        keep = []
+        for c, rel, flow in proposals:
+            why = self._implausible(backend, c)
+            if why:
+                log.info("proximity %d-%d rejected: %s", c.frame_i, c.frame_j, why)
+                self.rejected.append(dict(frame_i=c.frame_i, frame_j=c.frame_j, reason="proximity: " + why,
+                                          inliers=c.inliers))
+                continue
+            keep.append((c, rel, flow))
+        if not keep:
+            return
+        worst = max(self._disagreement(poses[c.frame_i], poses[c.frame_j], c)[0] for c, _, _ in keep)
+        factors = [(c.frame_i, c.frame_j, rel.T_ij, rel.covariance, True) for c, rel, _ in keep]
+        if worst <= RETIRED_LINK_CORRECT or not self.corrections_allowed:
+            ids = backend.add_pose_constraints(factors)  # priors on the new frames: the map agrees already
+        else:
+            t0 = time.perf_counter()
+            frames = backend.frame_ids()
+            before = backend.poses_wc(frames)
+            live = [l.constraint for l in self.loops if not l.removed]
+            result = self.solve_pose_graph(before, live + self.retired_links + [c for c, _, _ in keep],
+                                           measured=backend.pose_graph_edges())
+            self.timings["pose_graph"].append(time.perf_counter() - t0)
+            ids = backend.reseed(result.poses_wc, result.scales, factors)
+            log.info("proximity to retired frames corrected the map: %s (largest disagreement %.2f)",
+                     ", ".join(f"{c.frame_i}-{c.frame_j}" for c, _, _ in keep), worst)
+            if on_correction is not None:
+                on_correction(before, backend.poses_wc(frames))
+        for (c, rel, flow), fid in zip(keep, ids):
+            self.retired_links.append(c)
+            self.proximity.record_link(c, flow, [fid])
 
     def _remove(self, backend, loop: AcceptedLoop, why: str) -> None:
         c = loop.constraint

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from dinovo_slam.config import LoopConfig
-from dinovo_slam.types import FactorBatch, FlowEstimator, Intrinsics
+from dinovo_slam.types import FactorBatch, FlowEstimator, Intrinsics, LoopConstraint
 
-from .relative_pose import relative_pose
+from .relative_pose import RelativePose, relative_pose
 
 log = logging.getLogger("dinovo_slam.loop")
 
@@ -53,6 +53,9 @@ class ProximityDetector:
         self.links: list[ProximityEdge] = []
         self._linked: set[tuple[int, int]] = set()
         self.rounds = 0
+        # pairs whose old frame is retired (backend.active_keyframes): proposals for the loop closer, which
+        # decides between a prior on the new frame and a pose-graph correction (take_proposals)
+        self._proposals: list[tuple[LoopConstraint, RelativePose, float]] = []
 
     def observe(self, fid: int, gray: np.ndarray) -> None:
         self.images[fid] = gray
@@ -65,6 +68,17 @@ class ProximityDetector:
 
     def clear(self) -> None:
         self._linked.clear()
+        self._proposals.clear()
+
+    def take_proposals(self) -> list[tuple[LoopConstraint, RelativePose, float]]:
+        """The last round's pairs to retired frames: (constraint, its PnP pose, mean flow px); the caller
+        inserts them (`record_link` then)."""
+        out, self._proposals = self._proposals, []
+        return out
+
+    def record_link(self, c: LoopConstraint, flow_px: float, factor_ids: list[int]) -> None:
+        self._linked.add((c.frame_i, c.frame_j))
+        self.links.append(ProximityEdge(c.frame_i, c.frame_j, c.inliers, flow_px, list(factor_ids)))
 
     def _project(self, T_wc: np.ndarray, P_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         P = (P_w - T_wc[:3, 3]) @ T_wc[:3, :3]
@@ -199,15 +213,21 @@ class ProximityDetector:
             if rel is None:
                 log.debug("proximity %d-%d: PnP found no consistent pose", i, j)
                 continue
+            if getattr(backend, "is_retired", lambda f: False)(i):  # the old end is out of iSAM2
+                self._proposals.append((LoopConstraint(i, j, rel.T_ij[:3, :3].copy(), rel.T_ij[:3, 3].copy(), 1.0,
+                                                       rel.inliers, "proximity", measures_scale=False), rel, flow))
+                self._linked.add((i, j))  # not proposed again
+                used += rel.inliers
+                continue
             found.append((i, j, flow, rel))
         if not found:
-            return 0
+            return used
         try:  # one update for the round: each update linking old frames re-eliminates the path between them
             ids = list(backend.add_pose_constraints([(i, j, rel.T_ij, rel.covariance, True)
                                                      for i, j, _, rel in found]))
         except ValueError as exc:
             log.warning("proximity constraints not inserted: %s", exc)
-            return 0
+            return used
         for (i, j, flow, rel), fid in zip(found, ids):
             self._linked.add((i, j))
             self.links.append(ProximityEdge(i, j, rel.inliers, flow, [fid]))

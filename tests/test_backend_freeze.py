@@ -115,3 +115,60 @@ def test_retiring_nothing_changes_nothing(long_sim):
     n_factors = be.stats()["factors"]
     assert be.retire_before(be.frame_ids()[0]) == 0
     assert be.stats()["factors"] == n_factors and be.stats()["retired_frames"] == 0
+
+
+def _yaw_shift(deg: float, t: tuple[float, float, float]) -> np.ndarray:
+    a = np.radians(deg)
+    S = np.eye(4)
+    S[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    S[:3, 3] = t
+    return S
+
+
+def test_the_retired_map_keeps_the_relative_poses_it_retired_with(long_sim):
+    """A loop correction's pose graph reads the retired map's edges from `pose_graph_edges`: what was measured
+    when each frame retired, never what an earlier correction made of it (the estimate would bake that in),
+    and in the units of the structure as it is now (a re-seed's scale is accumulated)."""
+    be = feed(long_sim, ACTIVE)
+    edges = be.pose_graph_edges()
+    frames = be.frame_ids()
+    retired = [f for f in frames if be.is_retired(f)]
+    assert sorted(a for a, _ in edges) == retired  # one edge per retired frame, to its successor
+    a, b = retired[3], retired[4]
+    measured = np.linalg.inv(be.pose_wc(a)) @ be.pose_wc(b)
+    np.testing.assert_allclose(edges[(a, b)], measured, atol=1e-12)
+    # a correction that bends the retired map (frame a alone turned and moved) and scales its structure x1.5
+    bent = {a: _yaw_shift(5.0, (0.3, 0.0, -0.2)) @ be.pose_wc(a)}
+    be.reseed(bent, {f: 1.5 for f in frames})
+    now = np.linalg.inv(be.pose_wc(a)) @ be.pose_wc(b)
+    assert np.linalg.norm(now[:3, 3] - measured[:3, 3]) > 0.1  # the estimate carries the bend ...
+    expected = measured.copy()
+    expected[:3, 3] *= 1.5  # ... the edge does not: the measured pose, in the 1.5x structure's units
+    np.testing.assert_allclose(be.pose_graph_edges()[(a, b)], expected, atol=1e-12)
+
+
+def test_a_prior_from_a_retired_frame_follows_it_when_a_reseed_moves_it(long_sim):
+    be = feed(long_sim, ACTIVE)
+    frames = be.frame_ids()
+    i, j = frames[0], frames[-1]
+    wanted = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    be.add_pose_constraint(i, j, wanted, (1e-4, 1e-4))
+    shift = _yaw_shift(20.0, (2.0, 0.0, -1.0))  # the whole map moved by a loop correction
+    be.reseed({f: shift @ be.pose_wc(f) for f in frames})
+    got = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    # a prior left at frame i's old pose would drag j 2.2 m and 20 degrees back; re-centred, nothing moves
+    assert np.linalg.norm(got[:3, 3] - wanted[:3, 3]) < 0.01
+
+
+def test_a_constraint_between_active_frames_survives_the_retirement_of_one(long_sim):
+    be = feed(long_sim, None)
+    frames = be.frame_ids()
+    i, j = frames[5], frames[-1]
+    wanted = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    wanted[:3, 3] += (0.3, 0.0, 0.0)
+    be.add_pose_constraint(i, j, wanted, (1e-4, 1e-4))
+    assert be.retire_before(frames[-ACTIVE]) > 0 and be.is_retired(i) and not be.is_retired(j)
+    shift = _yaw_shift(-15.0, (-1.0, 0.5, 3.0))
+    be.reseed({f: shift @ be.pose_wc(f) for f in frames})
+    got = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    assert np.linalg.norm(got[:3, 3] - wanted[:3, 3]) < 0.5 * 0.3  # still pulled 0.3 along i's x (dropped: 0)

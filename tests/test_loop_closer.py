@@ -102,6 +102,9 @@ class FakeBackend:
     def poses_wc(self, fs) -> dict[int, np.ndarray]:
         return {int(f): self.poses[int(f)] for f in fs}
 
+    def pose_graph_edges(self) -> dict:
+        return {}  # nothing retired
+
     def point_w(self, p: int) -> np.ndarray:
         return self.points[p]
 

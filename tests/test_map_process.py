@@ -100,19 +100,24 @@ def test_loops_halve_the_error_of_the_run_without_them(drive_and_revisit: Path, 
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="retired frames are moved by the Sim(3) pose graph alone, not refined: "
-                                       "1.66 m against 0.77 m without loops (benchmarks/RESULTS.md, sixth round)")
 def test_loops_still_close_on_frozen_landmarks(drive_and_revisit: Path, tmp_path: Path, no_loop_run: dict) -> None:
     """With a small active region (backend.active_keyframes) the revisited start is retired when the drive
     comes back to it: the classical loop and the proximity pairs must still close on the frozen map
-    (proximity through pose constraints) and halve the error of the run without loops. Today the loops close
-    (classical and proximity, no batch lost with landmark_prior_px=200) but make the run worse than none."""
+    (proximity pairs to retired frames join the Sim(3) pose graph, which re-solves the retired map from the
+    relative poses it had when it retired) and halve the error of the run without loops. Measured 0.207 m
+    against 0.772 m (1.66 m before the retired map kept its own measurements and proximity joined the
+    pose graph); the run that keeps every frame in iSAM2 scores 0.161 m."""
     res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", "backend.process_lag_frames=20",
               "backend.active_keyframes=40", "backend.landmark_prior_px=200")
     m = res.metrics
     assert m["backend_stats"]["frozen_landmarks"] > 0.5 * m["backend_stats"]["landmarks"], m["backend_stats"]
     assert any(l["source"] == "classical" and not l["removed"] for l in m["loop_closures"]), m["loop_stats"]
     assert m["ate_rmse_m"] <= 0.5 * no_loop_run["ate_rmse_m"], (m["ate_rmse_m"], no_loop_run["ate_rmse_m"])
+    gt = np.loadtxt(drive_and_revisit.parents[1] / "poses" / "00.txt").reshape(-1, 3, 4)
+    for l in m["loop_closures"]:  # true revisits only, classical and proximity
+        assert np.linalg.norm(gt[l["frame_i"]][:, 3] - gt[l["frame_j"]][:, 3]) < SAME_PLACE_M, l
+    retired = [l for l in m["loop_closures"] if l["source"] == "proximity" and l["frame_j"] - l["frame_i"] > 100]
+    assert retired, m["loop_closures"]  # the revisit's proximity pairs reach the retired start
 
 
 def test_a_worker_that_cannot_start_is_reported_before_the_run_folder(drive150: Path, tmp_path: Path) -> None:
