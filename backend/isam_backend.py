@@ -655,6 +655,28 @@ class IsamBackend:
                 raise KeyError(f"patch {p} is not in the backend's graph")
             return np.asarray(self._isam.calculateEstimatePoint3(L(p)), dtype=np.float64)
 
+    def points_w(self, patch_ids: Iterable[int]) -> np.ndarray:
+        """`point_w` of many patches at once, (n, 3); NaN rows for patches not in the map (pending, left
+        out). Frozen points are placed per host in one product (the loop detectors read thousands a round)."""
+        with self._lock:
+            ids = np.asarray(list(patch_ids) if not isinstance(patch_ids, np.ndarray) else patch_ids,
+                             dtype=np.int64).ravel()
+            out = np.full((ids.size, 3), np.nan)
+            by_host: dict[int, list[int]] = {}
+            for k, p in enumerate(ids.tolist()):
+                host = self._frozen_host.get(p)
+                if host is not None:
+                    by_host.setdefault(host, []).append(k)
+                elif p in self._landmarks:
+                    out[k] = self._isam.calculateEstimatePoint3(L(p))
+            for host, ks in by_host.items():
+                hid, p_c, _ = self._frozen_by_host[host]
+                order = np.argsort(hid, kind="stable")
+                at = order[np.searchsorted(hid, ids[ks], sorter=order)]
+                T = self.pose_wc(host)
+                out[ks] = p_c[at] @ T[:3, :3].T + T[:3, 3]
+            return out
+
     def inv_depths(self, patch_ids: Iterable[int]) -> dict[int, float]:
         """Current inverse depth of each patch in its host frame (for feeding back into the frontend)."""
         with self._lock:

@@ -65,6 +65,21 @@ def to_similarity3(M: np.ndarray) -> gtsam.Similarity3:
     return gtsam.Similarity3(gtsam.Rot3(U @ Vt), M[:3, 3] / s, s)
 
 
+def to_similarity3_many(M: np.ndarray) -> list[gtsam.Similarity3]:
+    """`to_similarity3` for a stack (n, 4, 4), with the determinants and SVDs batched (a pose graph over
+    thousands of keyframes spent most of its time converting them one by one)."""
+    M = np.asarray(M, float).reshape(-1, 4, 4)
+    det = np.linalg.det(M[:, :3, :3])
+    s = np.cbrt(det)
+    bad = ~(np.isfinite(s) & (s > 0))
+    if bad.any():
+        raise ValueError(f"not a Sim(3) matrix (det {det[bad][0]})")
+    U, _, Vt = np.linalg.svd(M[:, :3, :3] / s[:, None, None])
+    R = U @ Vt
+    t = M[:, :3, 3] / s[:, None]
+    return [gtsam.Similarity3(gtsam.Rot3(R[k]), t[k], float(s[k])) for k in range(len(M))]
+
+
 def from_similarity3(S: gtsam.Similarity3) -> np.ndarray:
     s = float(S.scale())
     M = np.eye(4)
@@ -104,23 +119,26 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
     for a, b in measured:
         if a not in known or b not in known:
             raise ValueError(f"measured edge {a}-{b}: frame not in the pose graph")
-    T = {f: np.asarray(poses_wc[f], float) for f in frames}
+    stack = np.stack([np.asarray(poses_wc[f], float) for f in frames])
+    T = dict(zip(frames, stack))
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    for f in frames:
-        values.insert(SYM(f), to_similarity3(T[f]))
-    graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), to_similarity3(T[frames[0]]),
-                                           gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
+    nodes = to_similarity3_many(stack)
+    for f, S in zip(frames, nodes):
+        values.insert(SYM(f), S)
+    graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), nodes[0], gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
     odom_noise = gtsam.noiseModel.Diagonal.Sigmas(sig.odom())
     consecutive = list(zip(frames[:-1], frames[1:]))
-    for a, b in consecutive:
-        rel = measured.get((a, b))
-        if rel is None:
-            rel = np.linalg.inv(T[a]) @ T[b]
-        graph.add(gtsam.BetweenFactorSimilarity3(SYM(a), SYM(b), to_similarity3(rel), odom_noise))
-    extra = [(a, b, M) for (a, b), M in measured.items() if (a, b) not in set(consecutive)]
-    for a, b, rel in [*extra_edges, *extra]:
-        graph.add(gtsam.BetweenFactorSimilarity3(SYM(int(a)), SYM(int(b)), to_similarity3(rel), odom_noise))
+    rel = np.linalg.inv(stack[:-1]) @ stack[1:]  # the estimate's odometry, unless measured
+    for k, ab in enumerate(consecutive):
+        if ab in measured:
+            rel[k] = measured[ab]
+    pairs = set(consecutive)
+    extra = [(a, b, M) for (a, b), M in measured.items() if (a, b) not in pairs]
+    edges = [*consecutive, *[(int(a), int(b)) for a, b, _ in [*extra_edges, *extra]]]
+    mats = np.concatenate([rel.reshape(-1, 4, 4), np.asarray([M for *_, M in [*extra_edges, *extra]], float).reshape(-1, 4, 4)])
+    for (a, b), S in zip(edges, to_similarity3_many(mats)):
+        graph.add(gtsam.BetweenFactorSimilarity3(SYM(a), SYM(b), S, odom_noise))
     huber = gtsam.noiseModel.mEstimator.Huber.Create(sig.loop_huber_k)
     loop_noise = {m: gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig.loop(m)))
                   for m in (True, False)}

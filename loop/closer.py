@@ -138,19 +138,12 @@ class LoopCloser:
         if not self.obs.get(fid) or not backend.has_frame(fid):
             return np.zeros((0, 2)), np.zeros((0,))
         T = backend.pose_wc(fid)
-        xy, pts = [], []
-        for pids, uv in self.obs[fid]:
-            for p, q in zip(pids.tolist(), uv):
-                try:
-                    pts.append(backend.point_w(p))
-                except KeyError:  # pending or left out by the backend
-                    continue
-                xy.append(q)
-        if not pts:
-            return np.zeros((0, 2)), np.zeros((0,))
-        P = (np.asarray(pts) - T[:3, 3]) @ T[:3, :3]
-        keep = P[:, 2] > 0
-        return np.asarray(xy)[keep], P[keep, 2]
+        pids = np.concatenate([p for p, _ in self.obs[fid]])
+        xy = np.concatenate([uv for _, uv in self.obs[fid]]).reshape(-1, 2)
+        P = backend.points_w(pids)  # NaN where pending or left out by the backend
+        P = (P - T[:3, 3]) @ T[:3, :3]
+        keep = np.isfinite(P).all(axis=1) & (P[:, 2] > 0)
+        return xy[keep], P[keep, 2]
 
     # --- after each backend update ------------------------------------------------------------------
     def after_update(self, backend, on_correction: CorrectionHandler | None = None) -> None:

@@ -116,15 +116,10 @@ class ProximityDetector:
         pts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for i in old:
             pids, xy = hosted[i]
-            keep, P = [], []
-            for k, p in enumerate(pids.tolist()):
-                try:
-                    P.append(backend.point_w(p))
-                    keep.append(k)
-                except KeyError:
-                    continue
-            if len(keep) >= MIN_VISIBLE:
-                pts[i] = (pids[keep], xy[keep], np.asarray(P))
+            P = backend.points_w(pids)
+            keep = np.isfinite(P).all(axis=1)  # pending or left out by the backend: NaN
+            if keep.sum() >= MIN_VISIBLE:
+                pts[i] = (pids[keep], xy[keep], P[keep])
         scored: list[tuple[float, int, int]] = []
         for j in recent:
             for i, (pids, xy, P) in pts.items():

@@ -172,3 +172,14 @@ def test_a_constraint_between_active_frames_survives_the_retirement_of_one(long_
     be.reseed({f: shift @ be.pose_wc(f) for f in frames})
     got = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
     assert np.linalg.norm(got[:3, 3] - wanted[:3, 3]) < 0.5 * 0.3  # still pulled 0.3 along i's x (dropped: 0)
+
+
+def test_points_w_reads_frozen_and_optimised_points_like_point_w(long_sim):
+    be = feed(long_sim, ACTIVE)
+    ids = be.landmark_ids()
+    frozen = be.is_frozen(ids)
+    assert 0 < frozen.sum() < len(ids)
+    pick = [*np.asarray(ids)[frozen][::7].tolist(), *np.asarray(ids)[~frozen][::7].tolist(), 10**9]
+    got = be.points_w(pick)
+    np.testing.assert_allclose(got[:-1], np.array([be.point_w(p) for p in pick[:-1]]), atol=1e-12)
+    assert np.isnan(got[-1]).all()  # not in the map

@@ -48,6 +48,9 @@ class FakeBackend:
     def point_w(self, p):
         return self.points[p]
 
+    def points_w(self, ids) -> np.ndarray:
+        return np.array([self.points.get(int(p), np.full(3, np.nan)) for p in ids]).reshape(-1, 3)
+
     def add(self, batch: FactorBatch):
         self.batches.append(batch)
         return list(range(batch.num_edges))
