@@ -223,6 +223,8 @@ class IsamBackend:
         # noise) of the prior it became on k (re-centred on r's pose whenever a re-seed moves r)
         self._between: dict[int, tuple[int, int, np.ndarray, np.ndarray, bool]] = {}  # ... T_ij, cov, robust
         self._con_priors: dict[int, tuple[int, int, np.ndarray, object]] = {}
+        self._replaced: dict[int, int] = {}  # handle of a constraint -> handle of the prior it became
+        self._left_with_retired: set[int] = set()  # handles of constraints whose both frames retired
         self.records: list[UpdateRecord] = []
         self.failures: list[dict] = []
         self._num_factors = 0
@@ -319,10 +321,18 @@ class IsamBackend:
         """Remove factors by the indices `add` / `add_pose_constraint` returned (one iSAM2 update).
 
         A variable left without factors leaves the graph. Removing the gauge or scale prior makes the problem
-        singular (BackendError).
+        singular (BackendError). A pose constraint that a retirement turned into a prior is removed as that
+        prior; one that left with its retired frames is already gone (nothing to do).
         """
         def plan() -> _Op | None:
-            hs = sorted({int(i) for i in indices})
+            hs = set()
+            for h in {int(i) for i in indices}:
+                while h in self._replaced:
+                    h = self._replaced[h]
+                if h in self._left_with_retired:
+                    continue
+                hs.add(h)
+            hs = sorted(hs)
             bad = [h for h in hs if h < 0 or h >= self._n_handles or not self._h_live[h]]
             if bad:
                 raise ValueError(f"remove_factors: no such factor index in the graph: {bad[:10]}"
@@ -473,7 +483,10 @@ class IsamBackend:
             kept = [(h, self._between[h]) for h in sorted(remove) if h in self._between]
             for h, (fi, fj, T, cov, robust) in kept:
                 if (fi in retiring) != (fj in retiring):
-                    self._plan_constraint(op, fi, fj, T, cov, robust, retiring)
+                    self._replaced[h] = self._plan_constraint(op, fi, fj, T, cov, robust, retiring)
+                else:
+                    self._left_with_retired.add(h)
+            self._left_with_retired.update(h for h in remove if h in self._con_priors)  # its frame retires
             self._record_retired_edges(old, stay[0], poses)
             self._finish_plan(op)
             self._forget(sorted(remove))

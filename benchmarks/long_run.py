@@ -92,7 +92,7 @@ def at_marks(frames: dict, batches: dict, marks: list[int]) -> list[dict]:
             row.update(isam_update_p99_s=round(p99(upd), 3), isam_update_max_s=round(float(upd.max()), 3),
                        proximity_max_s=round(float(batches["proximity_s"][b].max()), 3),
                        correction_max_s=round(float(corr.max()), 3), reseed_max_s=round(float(batches["reseed_s"][b].max()), 3),
-                       freeze_max_s=round(float(batches["freeze_s"][b].max()), 3),
+                       retire_max_s=round(float(batches["retire_s"][b].max()), 3),
                        worker_rss_mb=round(float(batches["rss_mb"][b].max()), 0),
                        landmarks=int(batches["landmarks"][b][-1]), frozen=int(batches["frozen"][b][-1]),
                        factors=int(batches["factors"][b][-1]))
@@ -131,7 +131,7 @@ def plot(frames: dict, batches: dict, path: Path, title: str) -> None:
     ax[0].legend(loc="upper left")
     if batches:
         ax[1].semilogy(batches["frame"], np.maximum(batches["isam_update_max_s"], 1e-4), ".", ms=2, label="iSAM2 update")
-        for key, mk in (("freeze_s", "v"), ("proximity_s", "^"), ("correction_s", "s")):
+        for key, mk in (("retire_s", "v"), ("proximity_s", "^"), ("correction_s", "s")):
             m = batches[key] > 1e-3  # the rows where it ran (a skipped step still times a few microseconds)
             ax[1].semilogy(batches["frame"][m], batches[key][m], mk, ms=4, label=key[:-2])
         ax[1].set_ylabel("s")

@@ -89,7 +89,8 @@ class BackendConfig(Section):
     active_keyframes: int = Field(
         0, ge=0, description="bounded map cost on long drives: keyframes older than the newest N leave iSAM2 "
                              "(pose kept, landmarks frozen with their host; loop corrections still move them "
-                             "through the Sim(3) pose graph, but bundle adjustment no longer refines them). "
+                             "through the Sim(3) pose graph, which re-solves them from the relative poses they "
+                             "retired with, but bundle adjustment no longer refines them). "
                              "0 = every keyframe stays in the optimisation")
     freeze_every: int = Field(10, ge=1, description="with active_keyframes: keyframes between two retirements")
     landmark_prior_px: float | None = Field(

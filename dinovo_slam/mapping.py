@@ -159,12 +159,12 @@ class MapService:
         for c in self.corrections[applied:]:
             batch = moved_batch(batch, c)
         t0, n_records = time.perf_counter(), len(self.backend.records)
-        loop_marks = {k: len(self.loop.timings.get(k, ())) for k in ("proximity", "correction")}
+        loop_marks = {k: len(self.loop.timings.get(k, ())) for k in ("proximity", "correction", "retired_links")}
         self.backend.add(batch)
         self._check_finite(batch, frame)
         t_add = time.perf_counter()
         self._retire_old_keyframes()
-        t_freeze = time.perf_counter()
+        t_retire = time.perf_counter()
         self.loop.observe_batch(batch)
         self._before = self._after = None
         self._loops_in_batch = 0
@@ -172,7 +172,7 @@ class MapService:
         # while earlier ones are still on their way to the frontend would stack on stale data
         self.loop.corrections_allowed = applied >= len(self.corrections)
         self.loop.after_update(self.backend, self._on_correction)
-        self._record_timeline(seq, batch, frame, t0, t_add, t_freeze, n_records, loop_marks)
+        self._record_timeline(seq, batch, frame, t0, t_add, t_retire, n_records, loop_marks)
         if self._before is None or self._after is None:
             return None
         before = {f: T for f, T in self._before.items() if f in self._after}
@@ -181,7 +181,7 @@ class MapService:
         return correction
 
     def _record_timeline(self, seq: int, batch: FactorBatch, frame: int | None, t0: float, t_add: float,
-                         t_freeze: float, n_records: int, loop_marks: dict[str, int]) -> None:
+                         t_retire: float, n_records: int, loop_marks: dict[str, int]) -> None:
         """One row of `timeline` per batch: where the map worker's time and memory go (benchmarks/long_run.py)."""
         recs = self.backend.records[n_records:]
         upd = [r.seconds for r in recs if r.kind in ("batch", "constraint", "remove", "recovery")]
@@ -190,11 +190,12 @@ class MapService:
         self.timeline.append(dict(
             batch=seq, frame=-1 if frame is None else int(frame),
             newest_keyframe=int(max(batch.pose_guesses_wc)) if batch.pose_guesses_wc else -1,
-            add_s=round(t_add - t0, 5), freeze_s=round(t_freeze - t_add, 5),
-            loop_s=round(time.perf_counter() - t_freeze, 5),
+            add_s=round(t_add - t0, 5), retire_s=round(t_retire - t_add, 5),
+            loop_s=round(time.perf_counter() - t_retire, 5),
             isam_update_max_s=round(max(upd), 5) if upd else 0.0, isam_update_total_s=round(sum(upd), 5),
             reseed_s=round(sum(r.seconds for r in recs if r.kind == "reseed"), 5),
-            proximity_s=round(new["proximity"], 5), correction_s=round(new["correction"], 5),
+            proximity_s=round(new["proximity"], 5),
+            correction_s=round(new["correction"] + new["retired_links"], 5),  # classical, or to retired frames
             loops=self._loops_in_batch, frames=stats["frames"], landmarks=stats["landmarks"],
             frozen=stats["frozen_landmarks"], retired=stats["retired_frames"], factors=stats["factors"],
             rss_mb=round(current_rss_mb(), 1)))
@@ -206,7 +207,7 @@ class MapService:
         if b.active_keyframes <= 0 or self._batches % b.freeze_every:
             return
         frames = self.backend.frame_ids()
-        if len(frames) > b.active_keyframes:  # its time is in the timeline (freeze_s)
+        if len(frames) > b.active_keyframes:  # its time is in the timeline (retire_s)
             self.backend.retire_before(frames[-b.active_keyframes])
 
     def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> None:

@@ -183,3 +183,21 @@ def test_points_w_reads_frozen_and_optimised_points_like_point_w(long_sim):
     got = be.points_w(pick)
     np.testing.assert_allclose(got[:-1], np.array([be.point_w(p) for p in pick[:-1]]), atol=1e-12)
     assert np.isnan(got[-1]).all()  # not in the map
+
+
+def test_a_loop_factor_can_be_removed_after_its_frames_retire(long_sim):
+    """The loop closer removes a loop by the factor indices it got back; a retirement in between turns the
+    constraint into a prior (removed as that) or takes it out with its frames (nothing left to remove)."""
+    be = feed(long_sim, None)
+    frames = be.frame_ids()
+    rel = lambda a, b: np.linalg.inv(be.pose_wc(a)) @ be.pose_wc(b)  # noqa: E731
+    one_end = be.add_pose_constraint(frames[5], frames[-1], rel(frames[5], frames[-1]), (0.01, 0.01))
+    both = be.add_pose_constraint(frames[2], frames[6], rel(frames[2], frames[6]), (0.01, 0.01))
+    be.retire_before(frames[-ACTIVE])
+    n = be.stats()["factors"]
+    be.remove_factors(one_end)  # the prior it became
+    assert be.stats()["factors"] == n - 1
+    be.remove_factors(both)  # left with its frames
+    assert be.stats()["factors"] == n - 1
+    with pytest.raises(ValueError, match="no such factor"):
+        be.remove_factors([10**9])
