@@ -310,6 +310,8 @@ class IsamBackend:
         with self._lock:
             out = {}
             for a, (b, M) in self._retired_edges.items():
+                if b not in self._retired and b not in self._frames:
+                    continue  # the successor left the map: the estimate links a to whatever follows
                 ca, cb = self._scale.get(a, 1.0), self._scale.get(b, 1.0)
                 E = M.copy()
                 E[:3, :3] *= ca / cb
