@@ -159,6 +159,12 @@ def _subset(values: gtsam.Values, keys: Iterable[int]) -> gtsam.Values:
     return out
 
 
+def _scaled_translation(T: np.ndarray, k: float) -> np.ndarray:
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[:3, 3] *= float(k)
+    return out
+
+
 class IsamBackend:
     """Incremental map of keyframe poses and patch landmarks (see the module docstring)."""
 
@@ -286,9 +292,7 @@ class IsamBackend:
         if fj in fixed:  # written from the fixed end: the covariance moved to i's tangent space
             Ad = gtsam.Pose3(T).AdjointMap()
             cov, (fi, fj), T = Ad @ cov @ Ad.T, (fj, fi), np.linalg.inv(T)
-        noise = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
-        if robust and self._kernel is not None:
-            noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
+        noise = self._constraint_noise(cov, robust)
         if fi in fixed:
             h = self._new_handle(op, gtsam.PriorFactorPose3(X(fj), F.pose3(fixed[fi] @ T), noise), X(fj))
             self._con_priors[h] = (fi, fj, T, noise)
@@ -297,10 +301,40 @@ class IsamBackend:
             self._between[h] = (fi, fj, T, cov, robust)
         return h
 
-    def _constraint_priors_at(self) -> dict[int, object]:
-        """The priors that pose constraints to retired frames became, re-centred on the retired poses."""
-        return {h: gtsam.PriorFactorPose3(X(k), F.pose3(self._retired[r] @ T), noise)
-                for h, (r, k, T, noise) in self._con_priors.items() if self._h_live[h]}
+    def _constraint_noise(self, cov: np.ndarray, robust: bool):
+        noise = gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T))
+        if robust and self._kernel is not None:
+            noise = gtsam.noiseModel.Robust.Create(self._kernel, noise)
+        return noise
+
+    def _rescaled_constraints(self, scales: Mapping[int, float]) -> dict[int, object]:
+        """Pose constraints after a re-seed: a relative translation is in the units of its first frame's
+        structure, which the re-seed scaled (so it is scaled with it), and the priors that constraints to
+        retired frames became are re-centred on the retired frames' new poses."""
+        out = {}
+        for h, (fi, fj, T, cov, robust) in self._between.items():
+            k = float(scales.get(fi, 1.0))
+            if self._h_live[h] and k != 1.0:
+                T = T.copy()
+                T[:3, 3] *= k
+                self._between[h] = (fi, fj, T, cov, robust)
+                out[h] = gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), self._constraint_noise(cov, robust))
+        for h, (r, k_frame, T, noise) in self._con_priors.items():
+            if not self._h_live[h]:
+                continue
+            k = float(scales.get(r, 1.0))
+            if k != 1.0:
+                T = T.copy()
+                T[:3, 3] *= k
+                self._con_priors[h] = (r, k_frame, T, noise)
+            out[h] = gtsam.PriorFactorPose3(X(k_frame), F.pose3(self._retired[r] @ T), noise)
+        return out
+
+    def frame_scales(self, frame_ids: Iterable[int]) -> dict[int, float]:
+        """Per frame, the product of the structure scales the re-seeds applied to it (1 if none): the units
+        a relative pose measured on the map then is in."""
+        with self._lock:
+            return {int(f): self._scale.get(int(f), 1.0) for f in frame_ids}
 
     def pose_graph_edges(self) -> dict[tuple[int, int], np.ndarray]:
         """The retired map's edges for a Sim(3) loop correction: (a, b) -> the relative Sim(3) S_a^-1 S_b in
@@ -396,7 +430,11 @@ class IsamBackend:
             for host, (ids, p_c, rgb) in list(self._frozen_by_host.items()):
                 if host in scales:
                     self._frozen_by_host[host] = (ids, p_c * float(scales[host]), rgb)
-            replace.update(self._constraint_priors_at())
+            replace.update(self._rescaled_constraints(scales))
+            # the constraints were measured on the map before this correction: their translations are in
+            # frame i's units then, which the correction scaled by scales[i]
+            constraints = [(fi, fj, _scaled_translation(T, scales.get(int(fi), 1.0)), sig, robust)
+                           for fi, fj, T, sig, robust in constraints]
             with self._plan_lock:  # after the retired poses moved: a constraint to one becomes a prior there
                 cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)

@@ -105,6 +105,11 @@ class LoopConstraint:
     inliers: int
     source: str  # "proximity" | "classical"
     measures_scale: bool = True  # False for a PnP pose (proximity): the pose graph leaves the scale ratio free
+    # the structure scales the map's corrections had applied to frame_i and frame_j when this was measured
+    # (IsamBackend.frame_scales): later corrections rescale the map, and a constraint kept for later pose
+    # graphs is converted to the map's units of the day (loop/closer.py, in_current_units)
+    scale_i: float = 1.0
+    scale_j: float = 1.0
 
 
 class FlowEstimator(Protocol):

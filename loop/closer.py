@@ -20,6 +20,7 @@ pose-graph solver is handed in by the pipeline.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -48,6 +49,19 @@ LOOP_TRANS_SIGMA_MIN = 0.05  # map units
 INCONSISTENT_FACTOR = 3.0
 RETIRED_LINK_CORRECT = 0.05  # map units: proximity pairs to retired frames that disagree more correct the map
 LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree  # a kept loop whose error exceeds this times the plausibility bound is removed
+
+
+def in_current_units(c: LoopConstraint, scales: dict[int, float]) -> LoopConstraint:
+    """A kept constraint in the map's present units: corrections since it was measured scaled frame i's
+    structure by k_i and frame j's by k_j, so its translation (in frame i's units) scales by k_i and its
+    relative scale (p_i = s R p_j + t) by k_i / k_j. Without this, kept loops drift out of agreement as the map is rescaled
+    and the pose graph ends up removing true loops as conflicting."""
+    k_i = scales.get(c.frame_i, 1.0) / c.scale_i
+    k_j = scales.get(c.frame_j, 1.0) / c.scale_j
+    if k_i == 1.0 and k_j == 1.0:
+        return c
+    return dataclasses.replace(c, translation=np.asarray(c.translation) * k_i, scale=c.scale * k_i / k_j,
+                               scale_i=c.scale_i * k_i, scale_j=c.scale_j * k_j)
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
@@ -272,11 +286,11 @@ class LoopCloser:
         is solved again without them. Returns whether the new loop was applied.
         """
         t0 = time.perf_counter()
+        c = self._stamped(backend, c)
         poses = backend.poses_wc(backend.frame_ids())  # the poses only: the map's points are not needed
         measured = backend.pose_graph_edges()  # the retired map's own relative poses, if frames retired
         live = [l for l in self.loops if not l.removed]
-        result = self.solve_pose_graph(poses, [l.constraint for l in live] + self.retired_links + [c],
-                                       measured=measured)
+        result = self.solve_pose_graph(poses, self._kept(backend, live) + [c], measured=measured)
         bad = [l for l, r in zip(live, result.loop_residuals[:len(live)]) if r > LOOP_RESIDUAL_MAX]
         if result.loop_residuals[-1] > LOOP_RESIDUAL_MAX or bad:
             bad = bad or live  # the new loop cannot be satisfied together with the kept ones
@@ -290,8 +304,7 @@ class LoopCloser:
             for l in bad:
                 self._remove(backend, l, f"conflicts with the better loop {c.frame_i}-{c.frame_j}")
             live = [l for l in self.loops if not l.removed]
-            result = self.solve_pose_graph(poses, [l.constraint for l in live] + self.retired_links + [c],
-                                           measured=measured)
+            result = self.solve_pose_graph(poses, self._kept(backend, live) + [c], measured=measured)
         self.timings["pose_graph"].append(time.perf_counter() - t0)
         T_new = result.poses_wc[c.frame_j]
         moved = float(np.linalg.norm(T_new[:3, 3] - poses[c.frame_j][:3, 3]))
@@ -317,6 +330,7 @@ class LoopCloser:
         is; so when the pairs disagree with the map beyond what a prior absorbs, they join the Sim(3) pose
         graph as loop edges (scale left free: PnP does not measure it) and the map is corrected as for a
         classical loop. Every such pair stays in later pose graphs, where it keeps the old map in place."""
+        proposals = [(self._stamped(backend, c), rel, flow) for c, rel, flow in proposals]
         poses = backend.poses_wc(sorted({f for c, _, _ in proposals for f in (c.frame_i, c.frame_j)}))
         keep = []
         for c, rel, flow in proposals:
@@ -337,8 +351,8 @@ class LoopCloser:
             t0 = time.perf_counter()
             frames = backend.frame_ids()
             before = backend.poses_wc(frames)
-            live = [l.constraint for l in self.loops if not l.removed]
-            result = self.solve_pose_graph(before, live + self.retired_links + [c for c, _, _ in keep],
+            live = [l for l in self.loops if not l.removed]
+            result = self.solve_pose_graph(before, self._kept(backend, live) + [c for c, _, _ in keep],
                                            measured=backend.pose_graph_edges())
             self.timings["pose_graph"].append(time.perf_counter() - t0)
             ids = backend.reseed(result.poses_wc, result.scales, factors)
@@ -349,6 +363,17 @@ class LoopCloser:
         for (c, rel, flow), fid in zip(keep, ids):
             self.retired_links.append(c)
             self.proximity.record_link(c, flow, [fid])
+
+    def _stamped(self, backend, c: LoopConstraint) -> LoopConstraint:
+        """The constraint with the map's units at measurement (see LoopConstraint.scale_i)."""
+        s = backend.frame_scales([c.frame_i, c.frame_j])
+        return dataclasses.replace(c, scale_i=s[c.frame_i], scale_j=s[c.frame_j])
+
+    def _kept(self, backend, live: list[AcceptedLoop]) -> list[LoopConstraint]:
+        """The kept loops (in `live` order) and the proximity links to retired frames, in today's units."""
+        cs = [l.constraint for l in live] + self.retired_links
+        scales = backend.frame_scales({f for c in cs for f in (c.frame_i, c.frame_j)})
+        return [in_current_units(c, scales) for c in cs]
 
     def _remove(self, backend, loop: AcceptedLoop, why: str) -> None:
         c = loop.constraint
@@ -371,8 +396,7 @@ class LoopCloser:
             return
         frames = backend.frame_ids()
         poses = backend.poses_wc(frames)
-        for l in live:
-            c = l.constraint
+        for l, c in zip(live, self._kept(backend, live)):
             dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
             max_t, max_r = self._allowed(self._path_between(poses, c.frame_i, c.frame_j))
             if dt > INCONSISTENT_FACTOR * max_t or dr > INCONSISTENT_FACTOR * max_r:

@@ -201,3 +201,34 @@ def test_a_loop_factor_can_be_removed_after_its_frames_retire(long_sim):
     assert be.stats()["factors"] == n - 1
     with pytest.raises(ValueError, match="no such factor"):
         be.remove_factors([10**9])
+
+
+def test_a_pose_constraint_is_rescaled_with_the_map_by_a_reseed(long_sim):
+    """A Sim(3) correction that doubles the map's scale doubles the relative translation a kept constraint
+    asks for; left as measured, the constraint would pull its frames back to half the distance."""
+    be = feed(long_sim, None)
+    frames = be.frame_ids()
+    i, j = frames[3], frames[-1]
+    measured = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    be.add_pose_constraint(i, j, measured, (1e-4, 1e-4))
+    origin = be.pose_wc(frames[0])[:3, 3]
+    doubled = {}
+    for f in frames:
+        T = be.pose_wc(f).copy()
+        T[:3, 3] = origin + 2.0 * (T[:3, 3] - origin)
+        doubled[f] = T
+    be.reseed(doubled, {f: 2.0 for f in frames})
+    got = np.linalg.inv(be.pose_wc(i)) @ be.pose_wc(j)
+    ratio = np.linalg.norm(got[:3, 3]) / np.linalg.norm(measured[:3, 3])
+    assert abs(ratio - 2.0) < 0.02, ratio  # the unscaled constraint would settle near 1x
+
+
+def test_a_kept_loop_is_converted_to_the_units_of_the_rescaled_map():
+    from dinovo_slam.loop.closer import in_current_units
+    from dinovo_slam.types import LoopConstraint
+
+    c = LoopConstraint(3, 90, np.eye(3), np.array([1.0, 0.0, 2.0]), 1.1, 50, "classical", scale_i=1.0, scale_j=2.0)
+    now = in_current_units(c, {3: 1.5, 90: 2.0})  # frame 3's structure scaled x1.5 since, frame 90's not
+    np.testing.assert_allclose(now.translation, [1.5, 0.0, 3.0])
+    assert now.scale == pytest.approx(1.1 * 1.5)  # p_i = s R p_j + t: i's side grew x1.5
+    assert in_current_units(c, {3: 1.0, 90: 2.0}) is c

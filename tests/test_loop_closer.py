@@ -111,6 +111,9 @@ class FakeBackend:
     def points_w(self, ids) -> np.ndarray:
         return np.array([self.points.get(int(p), np.full(3, np.nan)) for p in ids]).reshape(-1, 3)
 
+    def frame_scales(self, frames) -> dict:
+        return {int(f): 1.0 for f in frames}
+
     def estimate(self) -> Estimate:
         return Estimate(dict(self.poses), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3), np.uint8))
 

@@ -51,6 +51,9 @@ class FakeBackend:
     def points_w(self, ids) -> np.ndarray:
         return np.array([self.points.get(int(p), np.full(3, np.nan)) for p in ids]).reshape(-1, 3)
 
+    def frame_scales(self, frames) -> dict:
+        return {int(f): 1.0 for f in frames}
+
     def add(self, batch: FactorBatch):
         self.batches.append(batch)
         return list(range(batch.num_edges))
