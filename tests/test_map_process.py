@@ -104,9 +104,9 @@ def test_loops_still_close_on_frozen_landmarks(drive_and_revisit: Path, tmp_path
     """With a small active region (backend.active_keyframes) the revisited start is retired when the drive
     comes back to it: the classical loop and the proximity pairs must still close on the frozen map
     (proximity pairs to retired frames join the Sim(3) pose graph, which re-solves the retired map from the
-    relative poses it had when it retired) and halve the error of the run without loops. Measured 0.207 m
-    against 0.772 m (1.66 m before the retired map kept its own measurements and proximity joined the
-    pose graph); the run that keeps every frame in iSAM2 scores 0.161 m."""
+    relative poses it had when it retired, kept loops converted to the rescaled map's units) and halve the
+    error of the run without loops. Measured 0.122 m against 0.772 m (1.66 m before the retired map kept
+    its own measurements and proximity joined the pose graph); every frame in iSAM2: 0.170 m."""
     res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", "backend.process_lag_frames=20",
               "backend.active_keyframes=40", "backend.landmark_prior_px=200")
     m = res.metrics
