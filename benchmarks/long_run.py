@@ -156,6 +156,9 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="KEY=VALUE for dinovo run")
     ap.add_argument("--marks", type=int, nargs="+", default=[1500, 3000, 4500])
     ap.add_argument("--no-loop-baseline", action="store_true", help="skip the run without loop closure")
+    ap.add_argument("--baseline-run", type=Path, default=None,
+                    help="a finished run folder of the same drive without loop closure, evaluated instead of "
+                         "running it again (the baseline does not depend on the loop code)")
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench_long")
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "long_run.json")
     ap.add_argument("--plot", type=Path, default=ROOT / "benchmarks" / "results" / "long_run.png")
@@ -177,11 +180,16 @@ def main() -> None:
                   map_accuracy=metrics.get("map_accuracy"), run_dir=str(rd))
     result["false_loops"] = sum(not l["true"] for l in result["loops"])
     if not args.no_loop_baseline:
-        rb = run(seq, args.preset, args.work / "runs" / f"{tag}_{args.preset}_noloop",
-                 args.overrides + ["loop.proximity=false", "loop.classical=false"])
+        rb = args.baseline_run.resolve() if args.baseline_run else run(
+            seq, args.preset, args.work / "runs" / f"{tag}_{args.preset}_noloop",
+            args.overrides + ["loop.proximity=false", "loop.classical=false"])
+        mb = json.loads((rb / "metrics.json").read_text())
+        if mb.get("status") != "ok" or mb.get("frames") != args.frames:
+            raise SystemExit(f"baseline run {rb}: status {mb.get('status')}, {mb.get('frames')} frames "
+                             f"(needs a finished run of {args.frames} frames)")
         eb = evaluate(read_kitti(rb / "trajectory_kitti.txt", seq / "times.txt"), gt)
         result["no_loop"] = dict(ate_rmse_m=round(eb.ate_rmse_m, 3), ate_percent=round(eb.ate_percent_of_path, 3),
-                                 fps=round(json.loads((rb / "metrics.json").read_text())["fps"], 2))
+                                 fps=round(mb["fps"], 2), run_dir=str(rb))
         result["loop_over_no_loop"] = round(ev.ate_rmse_m / max(eb.ate_rmse_m, 1e-9), 3)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2) + "\n")
@@ -191,7 +199,7 @@ def main() -> None:
           + (f"; without loops {result['no_loop']['ate_rmse_m']} m (ratio {result['loop_over_no_loop']})"
              if "no_loop" in result else ""))
     keys = ["frames", "fps", "segment_fps", "wait_share", "wait_max_s", "isam_update_p99_s", "isam_update_max_s",
-            "proximity_max_s", "correction_max_s", "freeze_max_s", "pipeline_rss_mb", "worker_rss_mb"]
+            "proximity_max_s", "correction_max_s", "retire_max_s", "pipeline_rss_mb", "worker_rss_mb"]
     print(" | ".join(keys))
     for m in result["marks"]:
         print(" | ".join(str(m.get(k)) for k in keys))
