@@ -1,8 +1,9 @@
 """A Sim(3) pose graph over keyframes (GTSAM `Similarity3`, Levenberg-Marquardt): the loop correction.
 
 Nodes: S_wc per keyframe (camera -> world, with a scale). Edges: odometry between consecutive keyframes
-(the relative pose of the current estimate, scale 1) and loop edges (relative Sim(3) from a loop detector,
-wrapped in a robust kernel so one wrong loop cannot drag the graph). The first keyframe is held by a tight
+(the relative pose of the current estimate, scale 1, or, for frames that left iSAM2, the relative Sim(3)
+they retired with: `measured`) and loop edges (relative Sim(3) from a loop detector, wrapped in a robust
+kernel so one wrong loop cannot drag the graph; a PnP edge leaves the scale ratio free). The first keyframe is held by a tight
 prior (gauge). The solution gives corrected T_wc and, per frame, the factor by which the structure that frame
 hosts is scaled (`IsamBackend.reseed(poses, scales)` applies both).
 
