@@ -133,11 +133,6 @@ def between_covariance(sigmas: object) -> np.ndarray:
     return np.diag(s ** 2)
 
 
-def between_noise(sigmas: object) -> gtsam.noiseModel.Base:
-    """The noise model of `between_covariance(sigmas)`."""
-    return gtsam.noiseModel.Gaussian.Covariance(between_covariance(sigmas))
-
-
 def transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.atleast_2d(p) @ T[:3, :3].T + T[:3, 3]
 

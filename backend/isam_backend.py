@@ -315,8 +315,7 @@ class IsamBackend:
         for h, (fi, fj, T, cov, robust) in self._between.items():
             k = float(scales.get(fi, 1.0))
             if self._h_live[h] and k != 1.0:
-                T = T.copy()
-                T[:3, 3] *= k
+                T = _scaled_translation(T, k)
                 self._between[h] = (fi, fj, T, cov, robust)
                 out[h] = gtsam.BetweenFactorPose3(X(fi), X(fj), F.pose3(T), self._constraint_noise(cov, robust))
         for h, (r, k_frame, T, noise) in self._con_priors.items():
@@ -324,8 +323,7 @@ class IsamBackend:
                 continue
             k = float(scales.get(r, 1.0))
             if k != 1.0:
-                T = T.copy()
-                T[:3, 3] *= k
+                T = _scaled_translation(T, k)
                 self._con_priors[h] = (r, k_frame, T, noise)
             out[h] = gtsam.PriorFactorPose3(X(k_frame), F.pose3(self._retired[r] @ T), noise)
         return out

@@ -3,8 +3,8 @@
 Nodes: S_wc per keyframe (camera -> world, with a scale). Edges: odometry between consecutive keyframes
 (the relative pose of the current estimate, scale 1, or, for frames that left iSAM2, the relative Sim(3)
 they retired with: `measured`) and loop edges (relative Sim(3) from a loop detector, wrapped in a robust
-kernel so one wrong loop cannot drag the graph; a PnP edge leaves the scale ratio free). The first keyframe is held by a tight
-prior (gauge). The solution gives corrected T_wc and, per frame, the factor by which the structure that frame
+kernel so one wrong loop cannot drag the graph; a PnP edge leaves the scale ratio free). The first keyframe
+is held by a tight prior (gauge). The solution gives corrected T_wc and, per frame, the factor by which the structure that frame
 hosts is scaled (`IsamBackend.reseed(poses, scales)` applies both).
 
 Sim(3) as 4x4 matrices here: [[s R, t], [0, 1]], mapping p -> s R p + t (GTSAM's Similarity3(R, t', s) maps
@@ -57,13 +57,7 @@ class PoseGraphResult:
 
 
 def to_similarity3(M: np.ndarray) -> gtsam.Similarity3:
-    M = np.asarray(M, float)
-    s = float(np.cbrt(np.linalg.det(M[:3, :3])))
-    if not (np.isfinite(s) and s > 0):
-        raise ValueError(f"not a Sim(3) matrix (det {np.linalg.det(M[:3, :3])})")
-    R = M[:3, :3] / s
-    U, _, Vt = np.linalg.svd(R)  # re-orthonormalise
-    return gtsam.Similarity3(gtsam.Rot3(U @ Vt), M[:3, 3] / s, s)
+    return to_similarity3_many(M)[0]
 
 
 def to_similarity3_many(M: np.ndarray) -> list[gtsam.Similarity3]:
@@ -75,7 +69,7 @@ def to_similarity3_many(M: np.ndarray) -> list[gtsam.Similarity3]:
     bad = ~(np.isfinite(s) & (s > 0))
     if bad.any():
         raise ValueError(f"not a Sim(3) matrix (det {det[bad][0]})")
-    U, _, Vt = np.linalg.svd(M[:, :3, :3] / s[:, None, None])
+    U, _, Vt = np.linalg.svd(M[:, :3, :3] / s[:, None, None])  # re-orthonormalise
     R = U @ Vt
     t = M[:, :3, 3] / s[:, None]
     return [gtsam.Similarity3(gtsam.Rot3(R[k]), t[k], float(s[k])) for k in range(len(M))]
@@ -121,13 +115,13 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
         if a not in known or b not in known:
             raise ValueError(f"measured edge {a}-{b}: frame not in the pose graph")
     stack = np.stack([np.asarray(poses_wc[f], float) for f in frames])
-    T = dict(zip(frames, stack))
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     nodes = to_similarity3_many(stack)
     for f, S in zip(frames, nodes):
         values.insert(SYM(f), S)
-    graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), nodes[0], gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
+    graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), nodes[0],
+                                           gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
     odom_noise = gtsam.noiseModel.Diagonal.Sigmas(sig.odom())
     consecutive = list(zip(frames[:-1], frames[1:]))
     rel = np.linalg.inv(stack[:-1]) @ stack[1:]  # the estimate's odometry, unless measured
@@ -136,8 +130,9 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
             rel[k] = measured[ab]
     pairs = set(consecutive)
     extra = [(a, b, M) for (a, b), M in measured.items() if (a, b) not in pairs]
-    edges = [*consecutive, *[(int(a), int(b)) for a, b, _ in [*extra_edges, *extra]]]
-    mats = np.concatenate([rel.reshape(-1, 4, 4), np.asarray([M for *_, M in [*extra_edges, *extra]], float).reshape(-1, 4, 4)])
+    more = [*extra_edges, *extra]
+    edges = [*consecutive, *[(int(a), int(b)) for a, b, _ in more]]
+    mats = np.concatenate([rel, np.asarray([M for *_, M in more], float).reshape(-1, 4, 4)])
     for (a, b), S in zip(edges, to_similarity3_many(mats)):
         graph.add(gtsam.BetweenFactorSimilarity3(SYM(a), SYM(b), S, odom_noise))
     huber = gtsam.noiseModel.mEstimator.Huber.Create(sig.loop_huber_k)

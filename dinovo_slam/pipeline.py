@@ -27,8 +27,8 @@ from .progress import track
 from .run_folder import attach_log_file, create_run_folder, write_csv, write_json
 from .trajectory import Trajectory, write_kitti, write_tum
 from .types import FactorBatch, Frame, FrontendStatus
-log = logging.getLogger("dinovo_slam.pipeline")
 
+log = logging.getLogger("dinovo_slam.pipeline")
 
 
 TIMELINE_COLUMNS = ("frame", "wall_s", "track_s", "map_wait_s", "rss_mb")  # timeline.csv, one row per frame

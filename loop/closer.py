@@ -46,16 +46,16 @@ CorrectionHandler = Callable[[dict[int, np.ndarray], dict[int, np.ndarray]], Non
 LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a correction
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
 LOOP_TRANS_SIGMA_MIN = 0.05  # map units
-INCONSISTENT_FACTOR = 3.0
+INCONSISTENT_FACTOR = 3.0  # a kept loop whose error exceeds this times the plausibility bound is removed
 RETIRED_LINK_CORRECT = 0.05  # map units: proximity pairs to retired frames that disagree more correct the map
-LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree  # a kept loop whose error exceeds this times the plausibility bound is removed
+LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree
 
 
 def in_current_units(c: LoopConstraint, scales: dict[int, float]) -> LoopConstraint:
     """A kept constraint in the map's present units: corrections since it was measured scaled frame i's
     structure by k_i and frame j's by k_j, so its translation (in frame i's units) scales by k_i and its
-    relative scale (p_i = s R p_j + t) by k_i / k_j. Without this, kept loops drift out of agreement as the map is rescaled
-    and the pose graph ends up removing true loops as conflicting."""
+    relative scale (p_i = s R p_j + t) by k_i / k_j. Without this, kept loops drift out of agreement as the
+    map is rescaled and the pose graph ends up removing true loops as conflicting."""
     k_i = scales.get(c.frame_i, 1.0) / c.scale_i
     k_j = scales.get(c.frame_j, 1.0) / c.scale_j
     if k_i == 1.0 and k_j == 1.0:

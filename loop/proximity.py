@@ -208,7 +208,7 @@ class ProximityDetector:
             if rel is None:
                 log.debug("proximity %d-%d: PnP found no consistent pose", i, j)
                 continue
-            if getattr(backend, "is_retired", lambda f: False)(i):  # the old end is out of iSAM2
+            if backend.is_retired(i):  # the old end is out of iSAM2: the loop closer decides
                 self._proposals.append((LoopConstraint(i, j, rel.T_ij[:3, :3].copy(), rel.T_ij[:3, 3].copy(), 1.0,
                                                        rel.inliers, "proximity", measures_scale=False), rel, flow))
                 self._linked.add((i, j))  # not proposed again

@@ -62,6 +62,9 @@ class FakeBackend:
         self.constraints += [tuple(c) for c in items]
         return list(range(len(self.constraints) - len(items), len(self.constraints)))
 
+    def is_retired(self, f):
+        return False
+
     def is_frozen(self, pids):
         return np.zeros(len(pids), bool)
 
