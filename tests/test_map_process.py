@@ -63,10 +63,18 @@ def test_lag_zero_never_waits_for_the_worker(drive150: Path, tmp_path: Path) -> 
     assert batches.size >= 30 and (batches["rss_mb"] > 0).all() and (batches["factors"] > 0).all()
 
 
+LAG = 20  # frames between a batch and the correction it produced reaching the frontend
+
+
+@pytest.fixture(scope="module")
+def loop_run(drive_and_revisit: Path, tmp_path_factory):
+    """kitti_loop in the worker with a lag of LAG frames: one run for the lag test and the error ratio."""
+    return run(drive_and_revisit, tmp_path_factory.mktemp("loop"), "kitti_loop", f"backend.process_lag_frames={LAG}")
+
+
 @pytest.mark.slow
-def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_revisit: Path, tmp_path: Path) -> None:
-    lag = 20
-    res = run(drive_and_revisit, tmp_path / "loop", "kitti_loop", f"backend.process_lag_frames={lag}")
+def test_loop_correction_reaches_the_frontend_after_the_stated_lag(drive_and_revisit: Path, loop_run) -> None:
+    res, lag = loop_run, LAG
     m = res.metrics
     gt = np.loadtxt(drive_and_revisit.parents[1] / "poses" / "00.txt").reshape(-1, 3, 4)
     classical = [l for l in m["loop_closures"] if l["source"] == "classical" and not l["removed"]]
@@ -90,12 +98,11 @@ def no_loop_run(drive_and_revisit: Path, tmp_path_factory) -> dict:
 
 
 @pytest.mark.slow
-def test_loops_halve_the_error_of_the_run_without_them(drive_and_revisit: Path, tmp_path: Path,
-                                                       no_loop_run: dict) -> None:
+def test_loops_halve_the_error_of_the_run_without_them(loop_run, no_loop_run: dict) -> None:
     """Not a fixed percentage: the drive without loops already scores 0.50 %, under the 1 % this test used
     to ask. Measured: 0.203 m against 0.790 m (0.26); without the final refinement the loop run scored
     0.461 m (its last correction was still pending at the end)."""
-    loop = run(drive_and_revisit, tmp_path / "loop", "kitti_loop", "backend.process_lag_frames=20").metrics
+    loop = loop_run.metrics
     assert loop["ate_rmse_m"] <= 0.5 * no_loop_run["ate_rmse_m"], (loop["ate_rmse_m"], no_loop_run["ate_rmse_m"])
 
 
@@ -107,7 +114,7 @@ def test_loops_still_close_on_frozen_landmarks(drive_and_revisit: Path, tmp_path
     relative poses it had when it retired, kept loops converted to the rescaled map's units) and halve the
     error of the run without loops. Measured 0.122 m against 0.772 m (1.66 m before the retired map kept
     its own measurements and proximity joined the pose graph); every frame in iSAM2: 0.170 m."""
-    res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", "backend.process_lag_frames=20",
+    res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", f"backend.process_lag_frames={LAG}",
               "backend.active_keyframes=40", "backend.landmark_prior_px=200")
     m = res.metrics
     assert m["backend_stats"]["frozen_landmarks"] > 0.5 * m["backend_stats"]["landmarks"], m["backend_stats"]
