@@ -24,6 +24,18 @@ def drive150(tmp_path_factory) -> Path:
                         frames=DRIVE_FRAMES, seed=0)
 
 
+@pytest.fixture(scope="session")
+def default_run150(drive150: Path, tmp_path_factory):
+    """The default preset on drive150 (classical frontend, iSAM2 in the map worker, one thread, no plot): one
+    run shared by the tests that check its accuracy (test_pipeline) and its worker (test_map_process).
+    Tests read its run folder; none may write into it."""
+    from dinovo_slam.config import load_config
+    from dinovo_slam.pipeline import Pipeline
+
+    cfg = load_config("default", ["output.save_plot=false", "runtime.threads=1", "backend.process=true"])
+    return Pipeline(cfg, drive150, tmp_path_factory.mktemp("default_run150"), show_progress=False).run()
+
+
 CITY_TURN_FRAMES, CITY_TURN_SEED = 160, 5
 CITY_TURN_SIZE = (640, 192)
 

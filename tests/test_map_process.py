@@ -37,9 +37,9 @@ def drive_and_revisit(drive150: Path, tmp_path_factory) -> Path:
     return revisit_sequence(drive150, REVISIT, tmp_path_factory.mktemp("revisit"))
 
 
-def test_inline_and_worker_process_give_the_same_trajectory(drive150: Path, tmp_path: Path) -> None:
+def test_inline_and_worker_process_give_the_same_trajectory(drive150: Path, tmp_path: Path, default_run150) -> None:
     inline = run(drive150, tmp_path / "inline", "default", "backend.process=false")
-    worker = run(drive150, tmp_path / "worker", "default", "backend.process=true")
+    worker = default_run150  # the same settings with backend.process=true (conftest.py)
     assert worker.metrics["map_worker"]["mode"] == "process"
     assert inline.metrics["map_worker"]["mode"] == "inline"
     a = read_trajectory(inline.run_dir / "trajectory_tum.txt")

@@ -61,8 +61,8 @@ def constant_velocity_baseline(seq: Path, traj: Trajectory) -> float:
     return constant_velocity_ate(gt.positions[idx], gt.timestamps[idx])
 
 
-def test_synthetic_drive_tracked_within_one_percent_of_path(drive, tmp_path):
-    result = run(drive, tmp_path)
+def test_synthetic_drive_tracked_within_one_percent_of_path(drive, default_run150):
+    result = default_run150
     m = result.metrics
     assert m["initialized"] and m["frames"] == 150
     assert m["path_length_m"] > 100
