@@ -4,8 +4,8 @@ Nodes: S_wc per keyframe (camera -> world, with a scale). Edges: odometry betwee
 (the relative pose of the current estimate, scale 1, or, for frames that left iSAM2, the relative Sim(3)
 they retired with: `measured`) and loop edges (relative Sim(3) from a loop detector, wrapped in a robust
 kernel so one wrong loop cannot drag the graph; a PnP edge leaves the scale ratio free). The first keyframe
-is held by a tight prior (gauge). The solution gives corrected T_wc and, per frame, the factor by which the structure that frame
-hosts is scaled (`IsamBackend.reseed(poses, scales)` applies both).
+is held by a tight prior (gauge). The solution gives corrected T_wc and, per frame, the factor by which the
+structure that frame hosts is scaled (`IsamBackend.reseed(poses, scales)` applies both).
 
 Sim(3) as 4x4 matrices here: [[s R, t], [0, 1]], mapping p -> s R p + t (GTSAM's Similarity3(R, t', s) maps
 p -> s (R p + t'), so t' = t / s).

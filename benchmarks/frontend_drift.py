@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from map_export import render  # noqa: E402
+from map_export import add_drive_arguments, cli, render  # noqa: E402
 
 from dinovo_slam.trajectory import read_kitti, read_trajectory  # noqa: E402
 
@@ -58,9 +57,8 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict:
     seq = world / "sequences" / "00"
     out = args.work / "runs" / f"{world.name}_{args.preset}_{args.tag}"
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "dinovo_slam.cli", "run", str(seq), "-c", args.preset, "--out", str(out),
-                    "--set", "output.save_plot=false", "--set", "output.map_accuracy=false",
-                    *[a for o in args.overrides for a in ("--set", o)]], check=True, capture_output=True)
+    cli("run", str(seq), "-c", args.preset, "--out", str(out), "--set", "output.save_plot=false",
+        "--set", "output.map_accuracy=false", *[a for o in args.overrides for a in ("--set", o)])
     run_dir = (out / "latest").resolve()
     metrics = json.loads((run_dir / "metrics.json").read_text())
     est = read_trajectory(run_dir / "trajectory_tum.txt")
@@ -77,14 +75,9 @@ def one_seed(seed: int, args: argparse.Namespace) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 42, 44])
-    ap.add_argument("--frames", type=int, default=600)
-    ap.add_argument("--size", default="640x192")
-    ap.add_argument("--preset", default="kitti")
+    add_drive_arguments(ap, seeds=[0, 42, 44], preset="kitti")
     ap.add_argument("--window", type=int, default=25)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--tag", default="base", help="names the run folders (keep runs of other settings apart)")
-    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench_map")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "frontend_drift.json")
     args = ap.parse_args()
     runs = []

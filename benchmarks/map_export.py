@@ -37,6 +37,16 @@ def render(seed: int, frames: int, size: str, work: Path) -> Path:
     return out
 
 
+def add_drive_arguments(ap: argparse.ArgumentParser, seeds: list[int], preset: str) -> None:
+    """The options every driving_loop benchmark takes: which worlds, which run, where runs are cached."""
+    ap.add_argument("--seeds", type=int, nargs="+", default=seeds)
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--size", default="640x192")
+    ap.add_argument("--preset", default=preset)
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench_map")
+
+
 def cli(*args: str) -> subprocess.CompletedProcess:
     proc = subprocess.run([sys.executable, "-m", "dinovo_slam.cli", *args], capture_output=True, text=True)
     if proc.returncode != 0:
@@ -95,14 +105,9 @@ def line(r: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 41, 42])
-    ap.add_argument("--frames", type=int, default=600)
-    ap.add_argument("--size", default="640x192")
-    ap.add_argument("--preset", default="kitti_loop")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    add_drive_arguments(ap, seeds=[0, 41, 42], preset="kitti_loop")
     ap.add_argument("--export-arg", dest="export_args", action="append", default=[],
                     help="extra `dinovo export` argument (repeat), e.g. --export-arg=--max-range=1.0")
-    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "bench_map")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "map_export.json")
     args = ap.parse_args()
     rows: list[dict] = []
