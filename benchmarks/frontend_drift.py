@@ -41,13 +41,13 @@ def windows(est_wc: np.ndarray, gt_wc: np.ndarray, w: int) -> list[dict]:
         b = a + w
         r_e = (np.linalg.inv(est_wc[a]) @ est_wc[b])[:3, :3]
         r_g = (np.linalg.inv(gt_wc[a]) @ gt_wc[b])[:3, :3]
-        v_e, v_g = Rotation.from_matrix(r_e).as_rotvec(), Rotation.from_matrix(r_g).as_rotvec()
+        v_g = Rotation.from_matrix(r_g).as_rotvec()
         turn = float(np.degrees(np.linalg.norm(v_g)))
         row = {"first": a, "last": b, "scale": float(s0 * step_e[a:b].sum() / max(step_g[a:b].sum(), 1e-12)),
                "turn_deg": turn, "turn_bias_deg": None}
-        if turn > MIN_TURN_DEG:
+        if turn > MIN_TURN_DEG:  # the error rotation about the true axis: no wrap at 180 degrees
             axis = v_g / np.linalg.norm(v_g)
-            row["turn_bias_deg"] = float(np.degrees(v_e @ axis) - turn)
+            row["turn_bias_deg"] = float(np.degrees(Rotation.from_matrix(r_g.T @ r_e).as_rotvec() @ axis))
         rows.append(row)
     return rows
 
