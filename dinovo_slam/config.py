@@ -64,7 +64,9 @@ class FrontendConfig(Section):
     max_residual: float = Field(128.0, gt=0.0)
     depth_prior: bool = True
     # classical frontend (Lucas-Kanade)
-    lk_window: int = Field(21, ge=5, le=63)
+    # 11 px: a 21 px window averages the motion that varies inside it on near, expanding and shearing surfaces
+    # (the road), so their flow came out short and the scale drifted (benchmarks/lk_accuracy.py, RESULTS.md)
+    lk_window: int = Field(11, ge=5, le=63, description="Lucas-Kanade window (pixels)")
     lk_levels: int = Field(3, ge=0, le=6)
     lk_fb_sigma: float = Field(3.0, gt=0.0, description="forward-backward error (px) at which weight halves")
     lk_photo_sigma: float = Field(100.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")

@@ -9,7 +9,7 @@ import numpy as np
 
 @dataclass
 class LKParams:
-    window: int = 21
+    window: int = 11  # FrontendConfig.lk_window's default
     levels: int = 3
     fb_sigma: float = 3.0  # forward-backward error (px) at which the weight halves
     photo_sigma: float = 100.0  # mean window error (grey levels) at which the weight halves

@@ -108,12 +108,25 @@ def test_backend_reproduces_the_window_solution_from_the_same_factors(drive):
     poses = torch.tensor(np.stack([g.pose_cw[f] for f in kf]), dtype=dt)
     fixed = torch.zeros(len(kf), dtype=torch.bool)
     fixed[0] = True  # the gauge; the scale gauge is held by the damping (and by a prior in the backend)
-    poses, invd = bundle_adjust(
-        poses, torch.tensor(g.p_xy, dtype=dt), torch.tensor(g.p_invd, dtype=dt),
-        torch.tensor(seq.intrinsics.as_array(), dtype=dt),
-        torch.tensor([index[int(h)] for h in g.p_host[rows]]), torch.tensor([index[int(f)] for f in g.e_frame]),
-        torch.tensor(rows), torch.tensor(g.e_xy, dtype=dt), torch.tensor(g.e_w, dtype=dt), fixed,
-        iterations=30, damping=1e-6)
+    K = torch.tensor(seq.intrinsics.as_array(), dtype=dt)
+
+    def solve(start):
+        rows = g.rows(g.e_patch)
+        return bundle_adjust(
+            start, torch.tensor(g.p_xy, dtype=dt), torch.tensor(g.p_invd, dtype=dt), K,
+            torch.tensor([index[int(h)] for h in g.p_host[rows]]), torch.tensor([index[int(f)] for f in g.e_frame]),
+            torch.tensor(rows), torch.tensor(g.e_xy, dtype=dt), torch.tensor(g.e_w, dtype=dt), fixed,
+            iterations=30, damping=1e-6)
+
+    poses_ba, invd = solve(poses)
+    # a patch the torch BA leaves at its inverse-depth bound is not at a stationary point of the unbounded
+    # problem iSAM2 solves (one patch at 1e-4 moved the poses by 0.076 of 2.7 m): both solve without it
+    bounded = ((invd <= 1.0001e-4) | (invd >= 9.999)).numpy()
+    if bounded.any():
+        g.delete_patches(g.p_id[bounded])
+        poses_ba, invd = solve(poses)
+    assert not ((invd <= 1.0001e-4) | (invd >= 9.999)).any()
+    poses = poses_ba
     solution = {f: inv_pose(poses[i].numpy()) for f, i in index.items()}
     g.p_invd = invd.numpy()
     # the backend starts from perturbed guesses (all but the two anchors) and must find the same solution

@@ -146,7 +146,7 @@ def tracking_loss(drive, tmp_path_factory):
 def test_tracking_loss_is_reported_and_the_system_reinitialises(tracking_loss):
     """Tracking is lost, reported, and a new map starts (initialised at frame 54 from 47..54); the map
     before the loss is tracked well, the new map keeps its scale. Bounds: half the constant-velocity line's
-    ATE on the same frames (measured: frames 0-40 0.053 m vs 2.215 m; whole run 2.01 m vs 8.60 m)."""
+    ATE on the same frames (measured: frames 0-40 0.018 m vs 2.215 m; whole run 1.28 m vs 8.60 m)."""
     result, traj, gt = tracking_loss
     m = result.metrics
     n = LOSS_FRAMES
@@ -170,11 +170,10 @@ def test_tracking_loss_is_reported_and_the_system_reinitialises(tracking_loss):
     assert m["ate_rmse_m"] <= 0.5 * cv, (m["ate_rmse_m"], m["path_length_m"], cv)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured: the re-initialised map scores ATE 0.187 m (0.81 % of 23.1 m) on frames 60-90 (0.411 m before "
-    "the PnP step of new keyframes), 1.2x the constant-velocity line's 0.161 m (0.70 %); the undisturbed "
-    "run scores 0.028 m there. The new map's two-view scale comes from the extrapolated motion"))
 def test_the_reinitialised_map_beats_half_the_constant_velocity_line(tracking_loss):
+    """The map started after the loss, on its own (its two-view scale comes from the extrapolated motion).
+    Measured: ATE 0.063 m on frames 60-90 against the constant-velocity line's 0.161 m (0.39 of it). It
+    failed (0.187 m, an expected failure) until the Lucas-Kanade window went from 21 to 11 px."""
     _, traj, gt = tracking_loss
     a, b = 60, LOSS_FRAMES
     seg = evaluate(segment(traj, a, b), segment(gt, a, b))
