@@ -31,6 +31,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from map_export import render  # noqa: E402
 
 from dinovo_slam.synth.writer import load_world_frame_depth  # noqa: E402
+from dinovo_slam.trajectory import read_kitti  # noqa: E402
+from frontend.geometry_np import project_patches  # noqa: E402
 from frontend.lk import LKParams, PyramidCache, track_points  # noqa: E402
 from frontend.selector import select_patches  # noqa: E402
 from frontend.structure import structure_prior  # noqa: E402
@@ -41,16 +43,14 @@ VISIBLE_TOL = (0.02, 0.05)  # relative, absolute (m): the later frame's depth th
 
 
 class World:
-    """Images, depth maps (metres), poses T_wc and intrinsics of a rendered world."""
+    """Images, depth maps (metres), poses T_cw and intrinsics of a rendered world."""
 
     def __init__(self, folder: Path) -> None:
         meta = json.loads((folder / "world.json").read_text())
-        self.fx, self.fy, self.cx, self.cy = (meta["intrinsics"][k] for k in ("fx", "fy", "cx", "cy"))
+        self.K = np.array([meta["intrinsics"][k] for k in ("fx", "fy", "cx", "cy")])
         self.size = (int(meta["width"]), int(meta["height"]))
         seq = next((folder / "sequences").iterdir())
-        rows = np.loadtxt(folder / "poses" / f"{seq.name}.txt").reshape(-1, 3, 4)
-        self.T_wc = np.tile(np.eye(4), (len(rows), 1, 1))
-        self.T_wc[:, :3] = rows
+        self.T_cw = np.linalg.inv(read_kitti(folder / "poses" / f"{seq.name}.txt", seq / "times.txt").poses)
         self.images = sorted((seq / "image_2").iterdir())
         self.depths = sorted((seq / "depth").iterdir())
 
@@ -61,13 +61,8 @@ class World:
         return load_world_frame_depth(self.depths[i])
 
     def project(self, i: int, j: int, xy: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels of frame i at depth z, seen from frame j: (pixels, depth in j)."""
-        X = np.stack([(xy[:, 0] - self.cx) / self.fx * z, (xy[:, 1] - self.cy) / self.fy * z, z,
-                      np.ones_like(z)], axis=1)
-        Y = (np.linalg.inv(self.T_wc[j]) @ self.T_wc[i] @ X.T).T
-        zj = Y[:, 2]
-        safe = np.where(np.abs(zj) > 1e-9, zj, 1e-9)
-        return np.stack([self.fx * Y[:, 0] / safe + self.cx, self.fy * Y[:, 1] / safe + self.cy], axis=1), zj
+        """Pixels of frame i at depth z (> 0), seen from frame j: (pixels, depth in j)."""
+        return project_patches(self.T_cw[i], self.T_cw[j], xy, 1.0 / np.maximum(z, 1e-9), self.K)
 
 
 def sample(depth: np.ndarray, xy: np.ndarray) -> np.ndarray:

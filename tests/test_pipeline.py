@@ -79,6 +79,7 @@ def test_synthetic_drive_tracked_within_one_percent_of_path(drive, default_run15
 def test_backend_reproduces_the_window_solution_from_the_same_factors(drive):
     """The frontend's live window, solved by the torch BA, and the same factors in iSAM2 agree."""
     import copy
+    import inspect
 
     import torch
 
@@ -103,7 +104,6 @@ def test_backend_reproduces_the_window_solution_from_the_same_factors(drive):
     g.delete_patches(g.p_id[counts < 2])
     kf = g.keyframes
     index = {f: i for i, f in enumerate(kf)}
-    rows = g.rows(g.e_patch)
     dt = torch.float64
     poses = torch.tensor(np.stack([g.pose_cw[f] for f in kf]), dtype=dt)
     fixed = torch.zeros(len(kf), dtype=torch.bool)
@@ -118,14 +118,19 @@ def test_backend_reproduces_the_window_solution_from_the_same_factors(drive):
             torch.tensor(rows), torch.tensor(g.e_xy, dtype=dt), torch.tensor(g.e_w, dtype=dt), fixed,
             iterations=30, damping=1e-6)
 
+    bounds = inspect.signature(bundle_adjust).parameters
+    lo, hi = bounds["min_inv_depth"].default, bounds["max_inv_depth"].default
+
+    def at_bound(invd):
+        return ((invd <= lo * (1 + 1e-4)) | (invd >= hi * (1 - 1e-4))).numpy()
+
     poses_ba, invd = solve(poses)
     # a patch the torch BA leaves at its inverse-depth bound is not at a stationary point of the unbounded
     # problem iSAM2 solves (one patch at 1e-4 moved the poses by 0.076 of 2.7 m): both solve without it
-    bounded = ((invd <= 1.0001e-4) | (invd >= 9.999)).numpy()
-    if bounded.any():
-        g.delete_patches(g.p_id[bounded])
+    if at_bound(invd).any():
+        g.delete_patches(g.p_id[at_bound(invd)])
         poses_ba, invd = solve(poses)
-    assert not ((invd <= 1.0001e-4) | (invd >= 9.999)).any()
+    assert not at_bound(invd).any()
     poses = poses_ba
     solution = {f: inv_pose(poses[i].numpy()) for f, i in index.items()}
     g.p_invd = invd.numpy()
