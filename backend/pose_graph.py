@@ -149,13 +149,15 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = graph.error(values)
     result = opt.optimize()
-    poses, scales = {}, {}
-    for f in frames:
-        M = from_similarity3(result.atSimilarity3(SYM(f)))
-        s = float(np.cbrt(np.linalg.det(M[:3, :3])))
-        P = np.eye(4)
-        P[:3, :3], P[:3, 3] = M[:3, :3] / s, M[:3, 3]
-        poses[f], scales[f] = P, s
+    # gtsam's Similarity3.matrix() is [R t; 0 1/s] (t unscaled): T_wc = [R, s t], read in one stack
+    mats = np.stack([result.atSimilarity3(SYM(f)).matrix() for f in frames])
+    s_all = 1.0 / mats[:, 3, 3]
+    P_all = np.zeros_like(mats)
+    P_all[:, :3, :3] = mats[:, :3, :3]
+    P_all[:, :3, 3] = mats[:, :3, 3] * s_all[:, None]
+    P_all[:, 3, 3] = 1.0
+    poses = dict(zip(frames, P_all))
+    scales = dict(zip(frames, s_all.tolist()))
     white = {m: gtsam.noiseModel.Diagonal.Sigmas(sig.loop(m)) for m in (True, False)}
     residuals = []
     for c, fac in zip(loops, loop_factors):

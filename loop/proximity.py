@@ -92,6 +92,58 @@ class ProximityDetector:
         return (z > 0) & np.isfinite(uv).all(1) & (uv[:, 0] >= BORDER_PX) & (uv[:, 0] < w - BORDER_PX) & \
             (uv[:, 1] >= BORDER_PX) & (uv[:, 1] < h - BORDER_PX)
 
+    def _old_points(self, backend, old: list[int], hosted: dict[int, tuple[np.ndarray, np.ndarray]]
+                    ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per old keyframe: its patches with a map point (ids, host pixels, world points), from one read."""
+        ids = [hosted[i][0] for i in old]
+        if not ids:
+            return {}
+        P_all = backend.points_w(np.concatenate(ids))
+        pts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        start = 0
+        for i, pids in zip(old, ids):
+            P = P_all[start:start + len(pids)]
+            start += len(pids)
+            keep = np.isfinite(P).all(axis=1)  # pending or left out by the backend: NaN
+            if keep.sum() >= MIN_VISIBLE:
+                pts[i] = (pids[keep], hosted[i][1][keep], P[keep])
+        return pts
+
+    def _score_pairs(self, recent: list[int], pts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                     poses: dict[int, np.ndarray], arc: dict[int, float], size: tuple[int, int]
+                     ) -> list[tuple[float, int, int]]:
+        """(mean flow, old, recent) of every candidate pair below the flow threshold. The old frames' points
+        are projected into each recent frame in one product (thousands of pairs a round on a long drive)."""
+        cfg = self.cfg
+        scored: list[tuple[float, int, int]] = []
+        olds = list(pts)
+        if not olds:
+            return scored
+        ids = np.asarray(olds)
+        centre = np.array([poses[i][:3, 3] for i in olds])
+        along = np.array([arc[i] for i in olds])
+        for j in recent:
+            # a revisit, not the view ahead on a straight road: the cameras are much closer than the path
+            # between them
+            near = (j - ids >= cfg.min_separation) & \
+                (np.linalg.norm(centre - poses[j][:3, 3], axis=1) <= REVISIT_RATIO * (arc[j] - along))
+            cand = [i for i in ids[near].tolist() if (i, j) not in self._linked]
+            if not cand:
+                continue
+            P = np.concatenate([pts[i][2] for i in cand])
+            xy = np.concatenate([pts[i][1] for i in cand])
+            which = np.repeat(np.arange(len(cand)), [len(pts[i][2]) for i in cand])
+            uv, z = self._project(poses[j], P)
+            vis = self._inside(uv, z, size)
+            n = np.bincount(which[vis], minlength=len(cand))
+            d = np.linalg.norm(uv[vis] - xy[vis], axis=1)
+            total = np.bincount(which[vis], weights=d, minlength=len(cand))
+            for k in np.flatnonzero(n >= MIN_VISIBLE).tolist():
+                flow = float(total[k] / n[k])
+                if flow < cfg.proximity_flow_thresh:
+                    scored.append((flow, cand[k], j))
+        return scored
+
     def run(self, backend, processed: list[int], hosted: dict[int, tuple[np.ndarray, np.ndarray]]) -> int:
         """One proximity round over the last `proximity_every` processed keyframes. Returns edges added."""
         if self.flow is None or len(processed) < 2:
@@ -113,29 +165,8 @@ class ProximityDetector:
         poses = backend.poses_wc(span)
         centres = np.array([poses[f][:3, 3] for f in span])
         arc = dict(zip(span, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))]))
-        pts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        for i in old:
-            pids, xy = hosted[i]
-            P = backend.points_w(pids)
-            keep = np.isfinite(P).all(axis=1)  # pending or left out by the backend: NaN
-            if keep.sum() >= MIN_VISIBLE:
-                pts[i] = (pids[keep], xy[keep], P[keep])
-        scored: list[tuple[float, int, int]] = []
-        for j in recent:
-            for i, (pids, xy, P) in pts.items():
-                if j - i < cfg.min_separation or (i, j) in self._linked:
-                    continue
-                # a revisit, not the view ahead on a straight road: the cameras are much closer than the
-                # path between them
-                if np.linalg.norm(poses[i][:3, 3] - poses[j][:3, 3]) > REVISIT_RATIO * (arc[j] - arc[i]):
-                    continue
-                uv, z = self._project(poses[j], P)
-                vis = self._inside(uv, z, size)
-                if vis.sum() < MIN_VISIBLE:
-                    continue
-                flow = float(np.linalg.norm(uv[vis] - xy[vis], axis=1).mean())
-                if flow < cfg.proximity_flow_thresh:
-                    scored.append((flow, i, j))
+        pts = self._old_points(backend, old, hosted)
+        scored = self._score_pairs(recent, pts, poses, arc, size)
         scored.sort()
         chosen: list[tuple[float, int, int]] = []
         order = {f: k for k, f in enumerate(processed)}
