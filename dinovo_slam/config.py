@@ -94,7 +94,9 @@ class BackendConfig(Section):
                              "through the Sim(3) pose graph, which re-solves them from the relative poses they "
                              "retired with, but bundle adjustment no longer refines them). "
                              "0 = every keyframe stays in the optimisation")
-    freeze_every: int = Field(10, ge=1, description="with active_keyframes: keyframes between two retirements")
+    freeze_every: int = Field(50, ge=1, description="with active_keyframes: keyframes between two retirements "
+                              "(fewer, larger retirements cost less in all: the 4,500-frame tour spent 295 s "
+                              "retiring every 10, 215 s every 50)")
     landmark_prior_px: float | None = Field(
         None, gt=0.0, description="strength of each landmark's weak prior, as pixels of one observation "
                                   "(null: 2000, backend/factors.py); 200 keeps iSAM2 solvable after loop "
@@ -180,6 +182,11 @@ class TrainConfig(Section):
     backbone: Literal["tiny", "vits14"] = "tiny"
     freeze_backbone: bool = Field(True, description="the paper freezes the ViT; a randomly initialised tiny ViT "
                                                     "may be trained (train_cpu.yaml)")
+    match_dim: int | None = Field(None, ge=8, le=512, description="matching feature channels of a network trained "
+                                  "from scratch (null: the architecture's, 128; the correlation's cost is "
+                                  "proportional to it)")
+    context_dim: int | None = Field(None, ge=16, le=1024, description="context features = the update operator's "
+                                    "hidden size of a network trained from scratch (null: 384)")
     init_weights: str | None = Field(None, description="depth_anything_v2_vits.pth (backbone + depth head) or a "
                                                        "dinovo-slam checkpoint to start from")
     synthetic: list[str] = Field(default_factory=list,

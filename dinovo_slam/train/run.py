@@ -73,10 +73,15 @@ def build_training_net(cfg: Config):
 
     t = cfg.train
     if t.init_weights:
+        if t.match_dim is not None or t.context_dim is not None:
+            raise ConfigError("train.match_dim / train.context_dim shape a network trained from scratch; "
+                              f"{t.init_weights} carries its own architecture (leave them null)")
         net = load_net(t.init_weights, "dinovo", allow_untrained=True)
         log.info("starting from %s", t.init_weights)
     else:
-        net = build_net("dinovo", {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone})
+        arch: dict[str, Any] = {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone}
+        arch.update({k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim)) if v is not None})
+        net = build_net("dinovo", arch)
         if t.backbone == "vits14":
             log.warning("training the ViT-S network from random weights; the paper starts from Depth Anything v2 "
                         "(train.init_weights=depth_anything_v2_vits.pth)")
