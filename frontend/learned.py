@@ -81,6 +81,16 @@ class LearnedFrontend(WindowOutputs):
         self.frozen_edges = 0
         self.edges_updated = 0
 
+    def flow_estimator(self):
+        """The update operator measuring flow between two arbitrary images (proximity loop closure); a CPU
+        copy of the network when the frontend runs on a GPU (the map worker process runs on the CPU)."""
+        import copy
+
+        from .learned_flow import LearnedFlowEstimator
+
+        net = self.net if self.device.type == "cpu" else copy.deepcopy(self.net).cpu()
+        return LearnedFlowEstimator(net, "cpu")
+
     # --- the per-frame loop --------------------------------------------------------------------------
     def track(self, frame: Frame) -> FactorBatch:
         t0 = time.perf_counter()

@@ -201,3 +201,29 @@ def test_with_ground_truth_flow_the_frontend_recovers_the_trajectory(small_drive
     m = evaluate(Trajectory(np.array(ids, float), np.stack([traj[i] for i in ids])),
                  Trajectory(np.array(ids, float), np.stack([frames[i].pose_wc for i in ids])))
     assert m.ate_rmse_m < ORACLE_ATE_FRACTION * m.path_length_m, (m.ate_rmse_m, m.path_length_m)
+
+
+def test_the_learned_flow_estimator_measures_points_with_the_update_operator(small_drive):
+    """Proximity parity: the learned frontend offers a flow estimator (the update operator on edges between
+    two arbitrary images). Its outputs are the protocol's: one finite position and weight in (0, 1) per point,
+    deterministic, and the object survives the trip to the map worker process (pickle)."""
+    import pickle
+
+    from dinovo_slam.frontend.learned_flow import LearnedFlowEstimator
+
+    cfg = load_config("default", TINY)
+    seq = open_sequence(small_drive, DataConfig())
+    fe = build_frontend(cfg.frontend, seq.intrinsics, device="cpu", seed=0)
+    est = fe.flow_estimator()
+    assert isinstance(est, LearnedFlowEstimator)
+    a, b = seq[0].image, seq[1].image
+    pts = np.array([[40.0, 30.0], [100.5, 50.25], [250.0, 70.0]])
+    xy, w = est(a, b, pts, pts + 1.0)
+    assert xy.shape == (3, 2) and w.shape == (3, 2)
+    assert np.isfinite(xy).all() and ((w > 0) & (w < 1)).all()
+    xy2, w2 = pickle.loads(pickle.dumps(est))(a, b, pts, pts + 1.0)
+    assert np.allclose(xy, xy2) and np.allclose(w, w2)
+    gray = a.mean(axis=2).astype(np.uint8)
+    assert np.isfinite(est(gray, gray, pts, pts)[0]).all()  # the map worker sends grey images
+    with pytest.raises(ValueError, match="guesses"):
+        est(a, b, pts, pts[:2])

@@ -9,7 +9,7 @@ update operator (flow correction, weight) -> two Gauss-Newton steps of the diffe
 Losses (weights 10 / 0.1 / 10 in the paper), each iteration weighted by gamma^(iterations - 1 - k):
 - pose: geodesic error (translation + rotation) of the relative poses of all active frame pairs (clamped);
 - flow: distance of every edge's reprojected patch centre from the ground-truth correspondence (poses and depth
-  give it), where the point is visible in the target;
+  give it), where the point is in front of the target camera and inside its image;
 - prior weight (distillation): the prior head at each patch against the posterior weights the update operator
   gives the patch's projections into its neighbouring frames (host +- 1) at the last iteration; patches with no
   such edge (zero weight) are dropped, and of the patches whose target is below 0.1, one tenth is kept as
@@ -97,8 +97,27 @@ def _edges(host: Tensor, n: int, radius: int, start: int = 0) -> tuple[Tensor, T
     return ii[keep], jj[keep], kk[keep]
 
 
+@dataclass
+class IterationTrace:
+    """What one unrolled iteration measured (the learning ladder's figures; `clip_loss(trace=...)`).
+
+    `target_epe_px`: mean end-point error of the update operator's predicted correspondences (reprojection +
+    delta) against the ground-truth induced flow, 1/4-resolution pixels, over the visible edges;
+    `reprojection_epe_px`: the same for the reprojection after the bundle adjustment; `weight` / `error`:
+    per visible edge, the mean predicted confidence and the predicted correspondence's true error.
+    """
+    iteration: int
+    edges: int
+    target_epe_px: float
+    target_median_px: float
+    reprojection_epe_px: float
+    weight: Tensor
+    error: Tensor
+
+
 def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
-              generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
+              generator: torch.Generator | None = None,
+              trace: list[IterationTrace] | None = None) -> tuple[Tensor, dict[str, float]]:
     model = net.module if hasattr(net, "module") else net
     device = next(model.parameters()).device
     images = clip.images.to(device)
@@ -179,10 +198,19 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
         Pc = unproject_patches(xy, invd, K4)
         est, _, _ = transform_and_project(poses, Pc, K4, ii, jj, kk)
         gt_xy, ok = induced_flow(full_xy[kk], d_gt[kk], gt_wc[ii], gt_wc[jj], K)  # per edge, full resolution
-        ok &= d_gt[kk] > 0
+        # a point that leaves the target image cannot be matched there: neither loss nor measure
+        ok &= (d_gt[kk] > 0) & (gt_xy[:, 0] >= 0) & (gt_xy[:, 0] <= W - 1) & (gt_xy[:, 1] >= 0) & \
+            (gt_xy[:, 1] <= H - 1)
         gt_small = (gt_xy + 0.5) / STRIDE - 0.5
         err = (est - gt_small).norm(dim=-1).clamp(max=MAX_FLOW_ERROR)
         flow_losses.append(err[ok].mean() if ok.any() else err.sum() * 0)
+        if trace is not None:
+            with torch.no_grad():
+                terr = (target - gt_small).norm(dim=-1)[ok]
+                trace.append(IterationTrace(it, int(ok.sum()), float(terr.mean()) if ok.any() else float("nan"),
+                                            float(terr.median()) if ok.any() else float("nan"),
+                                            float(err[ok].mean()) if ok.any() else float("nan"),
+                                            weight.detach()[ok].float().mean(-1).cpu(), terr.float().cpu()))
         if not structure_only:
             pose_losses.append(_pose_error(poses, gt_cw, n))
         weights_last = (weight, ok)

@@ -1,0 +1,52 @@
+"""The learning ladder's first rung, small: trained on one clip, the update operator's flow error on that clip
+falls below half the untrained network's (its baseline). Plus the rank correlation the second rung reports."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dinovo_slam.config import load_config
+from dinovo_slam.train.clips import ClipDataset
+from dinovo_slam.train.ladder import flow_report, overfit, spearman
+from dinovo_slam.train.run import build_training_net, objective_config, synthetic_sequences
+
+# the smallest configuration: 160x64 images (a 40x16 feature map), 5-frame clips, 16 patches a frame
+SMALL = ["train.synthetic=[driving_loop:60:5]", "train.synthetic_size=[160,64]", "train.clip_length=5",
+         "train.update_steps=8", "train.patches_per_frame=16", "train.edge_radius=2", "train.init_frames=3",
+         "train.match_dim=16", "train.context_dim=64", "runtime.threads=1", "runtime.device=cpu"]
+STEPS = 80  # measured: 1.57 -> 0.34 px (4.7x) in 80 steps, ~25 s on the 2-core CI machine
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    cfg = load_config("train_cpu", SMALL)
+    roots = synthetic_sequences(cfg.train.synthetic, tmp_path_factory.mktemp("ladder"), cfg.train.synthetic_size)
+    return cfg, ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[10]
+
+
+def test_overfitting_one_clip_halves_the_untrained_flow_error(clip):
+    cfg, c = clip
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    net = build_training_net(cfg)
+    obj = objective_config(cfg)
+    res = overfit(net, c, obj, STEPS, lr=1e-3, every=STEPS, ground_truth_poses=True)
+    # baseline: the same network before training, on the same clip and patch draw
+    assert np.isfinite(res.start.final_epe) and res.start.edges > 50
+    assert res.end.final_epe <= 0.5 * res.start.final_epe, res.as_dict()
+    assert res.end.final_median <= 0.5 * res.start.final_median
+    again = flow_report(net, [c], dataclasses.replace(obj, structure_only_steps=10**10))
+    assert again.final_epe == pytest.approx(res.end.final_epe, rel=1e-6)  # the measure is deterministic
+
+
+def test_spearman_rank_correlation_known_answers():
+    a = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert spearman(a, a ** 3) == pytest.approx(1.0)
+    assert spearman(a, -a) == pytest.approx(-1.0)
+    assert spearman(np.array([1.0, 2.0, 2.0, 3.0]), np.array([1.0, 2.0, 2.0, 3.0])) == pytest.approx(1.0)  # ties
+    assert np.isnan(spearman(a[:2], a[:2]))
+    rng = np.random.default_rng(0)
+    assert abs(spearman(rng.normal(size=5000), rng.normal(size=5000))) < 0.05  # independent samples
