@@ -1,5 +1,7 @@
 # The reduced network trained on this project's synthetic worlds on a CPU (what the shipped checkpoint uses):
-# a tiny ViT + DPT (NetConfig backbone "tiny"), short clips, few patches and update steps.
+# a tiny ViT + DPT (NetConfig backbone "tiny"), 32 matching and 128 context channels (the correlation and the
+# update operator cost ~3x less than at 128/384: benchmarks/learning_ladder.py speed), short clips, few
+# patches and update steps.
 base: train
 runtime:
   threads: 0
@@ -7,10 +9,12 @@ train:
   backbone: tiny
   freeze_backbone: false   # no pretrained weights exist for the tiny ViT: it learns with the heads
   init_weights: null
+  match_dim: 32
+  context_dim: 128
   synthetic: ["driving_loop:300:11", "aliasing:300:12", "driving_loop:300:13"]
   synthetic_size: [320, 96]
-  steps: 3000
-  lr: 3.0e-4
+  steps: 2000
+  lr: 5.0e-4
   clip_length: 7
   update_steps: 8
   patches_per_frame: 32

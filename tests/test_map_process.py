@@ -122,7 +122,8 @@ def test_loops_still_close_on_frozen_landmarks(drive_and_revisit: Path, tmp_path
     error of the run without loops. Measured 0.122 m against 0.772 m (1.66 m before the retired map kept
     its own measurements and proximity joined the pose graph); every frame in iSAM2: 0.170 m."""
     res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", f"backend.process_lag_frames={LAG}",
-              "backend.active_keyframes=40", "backend.landmark_prior_px=200")
+              "backend.active_keyframes=40", "backend.landmark_prior_px=200",
+              "backend.freeze_every=10")  # the schedule the figures above were measured with (default now 50)
     m = res.metrics
     assert m["backend_stats"]["frozen_landmarks"] > 0.5 * m["backend_stats"]["landmarks"], m["backend_stats"]
     assert any(l["source"] == "classical" and not l["removed"] for l in m["loop_closures"]), m["loop_stats"]
