@@ -18,9 +18,8 @@ import torch
 from torch import nn
 
 from .correlation import LEVELS, correlation, patch_features, pyramid
+from .learned import PIXEL_OFFSET, STRIDE
 
-STRIDE = 4  # the feature maps' resolution (frontend/learned.py)
-PIXEL_OFFSET = (STRIDE - 1) / 2.0  # map pixel u <-> image pixel STRIDE * u + PIXEL_OFFSET
 ITERATIONS = 6  # update-operator applications per measurement (the frontend's init_iters order)
 MAX_EDGES = 4096  # points measured per call (a proximity pair has a few hundred)
 
