@@ -11,6 +11,7 @@ as three equal channels, as the frontend does for grey cameras (KITTI's image_0)
 """
 from __future__ import annotations
 
+import io
 import os
 
 import numpy as np
@@ -36,6 +37,27 @@ class LearnedFlowEstimator:
         self.threads = threads  # in the map worker process: the frontend has the other cores
         self._owner = os.getpid()  # inline (same process) the frontend's own thread setting stays
         self.P = int(net.net_config.patch_size)
+
+    def __getstate__(self) -> dict:
+        # to the map worker process as plain bytes: pickling the module itself would pass every parameter
+        # tensor as a shared-memory file descriptor (multiprocessing refuses more than a few hundred)
+        buf = io.BytesIO()
+        torch.save({k: v.detach().cpu() for k, v in self.net.state_dict().items()}, buf)
+        state = {k: v for k, v in self.__dict__.items() if k not in ("net", "device")}
+        state.update(kind=self.net.kind, net_config=self.net.net_config.to_dict(), weights=buf.getvalue(),
+                     device=str(self.device))
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        from .weights import build_net
+
+        state = dict(state)
+        net = build_net(state.pop("kind"), state.pop("net_config"))
+        net.load_state_dict(torch.load(io.BytesIO(state.pop("weights")), map_location="cpu", weights_only=True))
+        device = torch.device(state.pop("device"))
+        self.__dict__.update(state)
+        self.device = device
+        self.net = net.to(device).eval()
 
     def _features(self, image: np.ndarray):
         img = torch.from_numpy(np.ascontiguousarray(image))
