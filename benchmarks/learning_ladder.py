@@ -34,14 +34,15 @@ from dinovo_slam.config import load_config  # noqa: E402
 from dinovo_slam.train.clips import ClipDataset  # noqa: E402
 from dinovo_slam.train.ladder import flow_report, overfit  # noqa: E402
 from dinovo_slam.train.objective import clip_loss  # noqa: E402
-from dinovo_slam.train.run import build_training_net, objective_config, synthetic_sequences  # noqa: E402
+from dinovo_slam.train.run import (build_training_net, objective_config, synthetic_sequences,  # noqa: E402
+                                  training_architecture)
 
 RESULTS = ROOT / "benchmarks" / "results"
 CACHE = ROOT / "runs" / "bench_ladder"
 
 
-def _config(args: argparse.Namespace, extra: list[str] = ()):
-    return load_config(args.config, [*args.overrides, *extra])
+def _config(args: argparse.Namespace):
+    return load_config(args.config, args.overrides)
 
 
 def _clips(cfg, specs: list[str], per_sequence: int, seed: int) -> list:
@@ -96,8 +97,7 @@ def cmd_speed(args: argparse.Namespace) -> dict:
     obj = objective_config(cfg)
     t = cfg.train
     clips = _clips(cfg, [args.clip_world], 4, args.seed)
-    full = {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone}
-    arch = {**full, **{k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim)) if v}}
+    full, arch = training_architecture(t, channels=False), training_architecture(t)
     rows = []
     for threads in args.threads:
         torch.set_num_threads(threads)

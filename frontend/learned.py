@@ -49,6 +49,14 @@ BA_DTYPE = torch.float64  # poses and depths in double: float32 loses depth prec
 STAGES = ("backbone", "heads", "selector", "correlation", "update", "ba", "total")
 
 
+def image_batch(image: np.ndarray, device: torch.device) -> torch.Tensor:
+    """One uint8 image (HxWx3, or HxW grey: three equal channels) as the network's (1, 3, H, W) float input."""
+    img = torch.from_numpy(np.ascontiguousarray(image))
+    if img.ndim == 2:
+        img = img[..., None].expand(*img.shape, 3)
+    return img.permute(2, 0, 1)[None].to(device, torch.float32)
+
+
 class LearnedFrontend(WindowOutputs):
     def __init__(self, cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "cpu", seed: int = 0,
                  net: nn.Module | None = None) -> None:
@@ -154,10 +162,7 @@ class LearnedFrontend(WindowOutputs):
     def _extract(self, image: np.ndarray):
         """Feature maps of one image: fmap (C, h, w), cmap (D, h, w), idepth and prior (h, w) or None."""
         t = time.perf_counter()
-        img = torch.from_numpy(np.ascontiguousarray(image))
-        if img.ndim == 2:
-            img = img[..., None].expand(*img.shape, 3)
-        x = img.permute(2, 0, 1)[None].to(self.device, torch.float32)
+        x = image_batch(image, self.device)
         extractor = getattr(self.net, "extractor", None)
         with self._autocast():
             if extractor is not None and hasattr(extractor, "encode"):

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from .correlation import LEVELS, correlation, patch_features, pyramid
-from .learned import PIXEL_OFFSET, STRIDE
+from .learned import PIXEL_OFFSET, STRIDE, image_batch
 
 ITERATIONS = 6  # update-operator applications per measurement (the frontend's init_iters order)
 MAX_EDGES = 4096  # points measured per call (a proximity pair has a few hundred)
@@ -60,11 +60,7 @@ class LearnedFlowEstimator:
         self.net = net.to(device).eval()
 
     def _features(self, image: np.ndarray):
-        img = torch.from_numpy(np.ascontiguousarray(image))
-        if img.ndim == 2:
-            img = img[..., None].expand(*img.shape, 3)
-        x = img.permute(2, 0, 1)[None].to(self.device, torch.float32)
-        return self.net.extract(x)
+        return self.net.extract(image_batch(image, self.device))
 
     def __call__(self, src: np.ndarray, dst: np.ndarray, pts: np.ndarray,
                  guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

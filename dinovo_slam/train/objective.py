@@ -109,7 +109,6 @@ class IterationTrace:
     iteration: int
     edges: int
     target_epe_px: float
-    target_median_px: float
     reprojection_epe_px: float
     weight: Tensor
     error: Tensor
@@ -208,7 +207,6 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
             with torch.no_grad():
                 terr = (target - gt_small).norm(dim=-1)[ok]
                 trace.append(IterationTrace(it, int(ok.sum()), float(terr.mean()) if ok.any() else float("nan"),
-                                            float(terr.median()) if ok.any() else float("nan"),
                                             float(err[ok].mean()) if ok.any() else float("nan"),
                                             weight.detach()[ok].float().mean(-1).cpu(), terr.float().cpu()))
         if not structure_only:

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from ..config import Config, save_config
+from ..config import Config, TrainConfig, save_config
 from ..errors import ConfigError
 from .augment import Augmentation
 from .clips import ClipDataset
@@ -68,6 +68,15 @@ def objective_config(cfg: Config) -> ObjectiveConfig:
                            structure_only_steps=t.structure_only_steps)
 
 
+def training_architecture(t: TrainConfig, channels: bool = True) -> dict[str, Any]:
+    """The NetConfig overrides of a network trained from scratch; `channels=False`: the architecture's own
+    matching and context channels (what train.match_dim / train.context_dim replace)."""
+    arch: dict[str, Any] = {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone}
+    if channels:
+        arch.update({k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim)) if v is not None})
+    return arch
+
+
 def build_training_net(cfg: Config):
     from ..frontend.weights import build_net, load_net
 
@@ -79,9 +88,7 @@ def build_training_net(cfg: Config):
         net = load_net(t.init_weights, "dinovo", allow_untrained=True)
         log.info("starting from %s", t.init_weights)
     else:
-        arch: dict[str, Any] = {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone}
-        arch.update({k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim)) if v is not None})
-        net = build_net("dinovo", arch)
+        net = build_net("dinovo", training_architecture(t))
         if t.backbone == "vits14":
             log.warning("training the ViT-S network from random weights; the paper starts from Depth Anything v2 "
                         "(train.init_weights=depth_anything_v2_vits.pth)")
