@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/learning_ladder.py overfit                  # rung 1: one clip
     .venv/bin/python benchmarks/learning_ladder.py generalise --weights W   # rung 2: unseen clips
     .venv/bin/python benchmarks/learning_ladder.py speed                    # training steps per hour
+    .venv/bin/python benchmarks/learning_ladder.py track --weights W        # rung 3 + the paper's ablation
 
 overfit: a freshly initialised network of the training preset (`-c train_cpu`: the reduced network) is
 trained on ONE clip of a synthetic drive for --steps steps; the flow error of the update operator's predicted
@@ -11,6 +12,11 @@ The rung asks for a 10x fall within a few hundred steps.
 
 generalise: the flow error and the weight/error rank correlation of a trained network (--weights) against an
 untrained one of the same architecture, on clips of drives whose seeds training never used (--seeds).
+
+track: `dinovo run` on unseen 150-frame drives (--seeds; none used in training) with the trained network as
+Ours (adaptive selector), Ours(random) (random patches), Ours(w/o depth) (every patch starts at the constant
+inverse depth, no depth prior) and the classical frontend, each in its own process: ATE (Sim(3)), % of path,
+fps. The rung asks for ATE <= 2 % of the path.
 
 speed: seconds per training step of the preset's network, the full architecture (match 128, context 384)
 against the preset's, one thread and all threads.
@@ -90,6 +96,57 @@ def cmd_generalise(args: argparse.Namespace) -> dict:
     return out
 
 
+TRACK_VARIANTS: dict[str, list[str]] = {
+    "ours": ["frontend.kind=dinovo"],
+    "ours_random": ["frontend.kind=dinovo", "frontend.selector=random"],
+    "ours_wo_depth": ["frontend.kind=dinovo", "frontend.depth_prior=false"],
+    "classical": ["frontend.kind=classical"],
+}
+
+
+def _run_drive(data: Path, out: Path, preset: str, overrides: list[str], weights: Path | None,
+               threads: int) -> dict:
+    import subprocess
+
+    cmd = [sys.executable, "-m", "dinovo_slam.cli", "run", str(data), "-c", preset, "--out", str(out),
+           "--set", f"runtime.threads={threads}"]
+    cmd += [a for o in overrides for a in ("--set", o)]
+    if weights is not None and "frontend.kind=dinovo" in overrides:
+        cmd += ["--weights", str(weights)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return {"status": "failed", "returncode": proc.returncode, "stderr": proc.stderr[-1500:]}
+    m = json.loads((out / "latest" / "metrics.json").read_text())
+    return {k: m.get(k) for k in ("status", "initialized", "frames", "keyframes", "ate_rmse_m", "path_length_m",
+                                  "ate_percent_of_path", "fps")}
+
+
+def cmd_track(args: argparse.Namespace) -> dict:
+    cfg = _config(args)
+    roots = synthetic_sequences([f"{args.world}:{args.frames}:{s}" for s in args.seeds], CACHE / "synthetic",
+                                cfg.train.synthetic_size)
+    rows = []
+    for seed, root in zip(args.seeds, roots):
+        for name in args.variants:
+            out = CACHE / "track" / f"{name}-s{seed}"
+            row = {"variant": name, "seed": seed,
+                   **_run_drive(root, out, args.preset, TRACK_VARIANTS[name] + args.run_overrides, args.weights,
+                                args.threads[0])}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    summary = {}
+    for name in args.variants:
+        pct = [r["ate_percent_of_path"] for r in rows if r["variant"] == name and r.get("ate_percent_of_path")
+               is not None]
+        fps = [r["fps"] for r in rows if r["variant"] == name and r.get("fps") is not None]
+        summary[name] = {"runs": sum(r["variant"] == name for r in rows), "evaluated": len(pct),
+                         "ate_percent_mean": round(sum(pct) / len(pct), 3) if pct else None,
+                         "ate_percent_max": round(max(pct), 3) if pct else None,
+                         "fps_mean": round(sum(fps) / len(fps), 2) if fps else None}
+    return {"rung": "track", "weights": str(args.weights), "preset": args.preset, "seeds": args.seeds,
+            "size": list(cfg.train.synthetic_size), "machine": _machine(), "summary": summary, "rows": rows}
+
+
 def cmd_speed(args: argparse.Namespace) -> dict:
     from dinovo_slam.frontend.weights import build_net
 
@@ -127,7 +184,7 @@ def cmd_speed(args: argparse.Namespace) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="rung", required=True)
-    for name in ("overfit", "generalise", "speed"):
+    for name in ("overfit", "generalise", "speed", "track"):
         p = sub.add_parser(name)
         p.add_argument("-c", "--config", default="train_cpu")
         p.add_argument("--set", dest="overrides", action="append", default=[])
@@ -147,10 +204,20 @@ def main() -> None:
             p.add_argument("--clips-per-drive", type=int, default=6)
         if name == "speed":
             p.add_argument("--steps", type=int, default=3)
+        if name == "track":
+            p.add_argument("--weights", type=Path, required=True)
+            p.add_argument("--preset", default="cpu_tiny", help="the run preset of the learned frontend")
+            p.add_argument("--world", default="driving_loop")
+            p.add_argument("--frames", type=int, default=150)
+            p.add_argument("--seeds", type=int, nargs="+", default=[201, 202, 203])
+            p.add_argument("--variants", nargs="+", default=list(TRACK_VARIANTS), choices=list(TRACK_VARIANTS))
+            p.add_argument("--run-set", dest="run_overrides", action="append", default=[],
+                           help="an override for every `dinovo run` (KEY=VALUE)")
     args = ap.parse_args()
     if args.rung != "speed":
         torch.set_num_threads(args.threads[0])
-    out = {"overfit": cmd_overfit, "generalise": cmd_generalise, "speed": cmd_speed}[args.rung](args)
+    out = {"overfit": cmd_overfit, "generalise": cmd_generalise, "speed": cmd_speed,
+           "track": cmd_track}[args.rung](args)
     path = args.json or RESULTS / f"learning_ladder_{args.rung}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")

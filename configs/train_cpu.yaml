@@ -13,10 +13,13 @@ train:
   context_dim: 128
   synthetic: ["driving_loop:300:11", "aliasing:300:12", "driving_loop:300:13"]
   synthetic_size: [320, 96]
-  steps: 2000
+  steps: 2500
   lr: 5.0e-4
+  pose_weight: 0.0         # flow loss only: at 10 (the paper's) the pose loss stalled the flow error at ~2 px
+                           # (benchmarks/RESULTS.md, eleventh round); the flow loss sees the estimated poses
   clip_length: 7
-  update_steps: 8
+  update_steps: 10
+  init_iterations: 5       # the first 4 frames converge for 5 iterations, then 3 join, then 2 more
   patches_per_frame: 32
   edge_radius: 3
   init_frames: 4

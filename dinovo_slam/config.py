@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import ConfigError
 
@@ -187,6 +187,9 @@ class TrainConfig(Section):
                                   "proportional to it)")
     context_dim: int | None = Field(None, ge=16, le=1024, description="context features = the update operator's "
                                     "hidden size of a network trained from scratch (null: 384)")
+    vit_patch: int | None = Field(None, ge=2, le=32, description="ViT patch size of a network trained from "
+                                  "scratch (null: the architecture's, 14); the matching features are "
+                                  "upsampled from this token grid, so a smaller patch localises finer")
     init_weights: str | None = Field(None, description="depth_anything_v2_vits.pth (backbone + depth head) or a "
                                                        "dinovo-slam checkpoint to start from")
     synthetic: list[str] = Field(default_factory=list,
@@ -197,8 +200,21 @@ class TrainConfig(Section):
     patches_per_frame: int = Field(96, ge=4, le=1024)
     edge_radius: int = Field(6, ge=1, le=32, description="edges to frames within this many of the patch's host")
     init_frames: int = Field(8, ge=2, le=64)
+    init_iterations: int = Field(8, ge=1, le=64, description="update iterations on the first init_frames before "
+                                 "the next frame joins (DPVO: 8); then one frame joins per iteration")
     log_every: int = Field(10, ge=1)
     tensorboard: bool = True
+
+    @model_validator(mode="after")
+    def _every_frame_joins(self) -> "TrainConfig":
+        # frames join one per iteration after init_iterations: with too few update steps the last frames of
+        # every clip would never be optimised and training would silently ignore them
+        joins = max(self.clip_length - self.init_frames, 0)
+        if self.init_iterations + joins > self.update_steps:
+            raise ValueError(f"train.update_steps ({self.update_steps}) must be at least train.init_iterations "
+                             f"({self.init_iterations}) + the frames that join a clip (clip_length - init_frames "
+                             f"= {joins})")
+        return self
 
 
 class Config(Section):

@@ -280,3 +280,11 @@ def test_effective_config_round_trips_through_yaml(tmp_path: Path, name: str) ->
     back = load_config(f)
     assert back == cfg
     assert back.to_yaml() == cfg.to_yaml()
+
+
+def test_training_update_steps_must_let_every_clip_frame_join() -> None:
+    # 15-frame clips, 8 initial frames optimised for 8 iterations, then 7 join one per iteration: 15 needed
+    assert load_config("train", ["train.update_steps=15"]).train.update_steps == 15
+    with pytest.raises(ConfigError, match="init_iterations"):
+        load_config("train", ["train.update_steps=14"])
+    assert load_config("train", ["train.update_steps=14", "train.init_iterations=7"]).train.init_iterations == 7

@@ -15,7 +15,8 @@ from dinovo_slam.train.run import build_training_net, objective_config, syntheti
 
 # the smallest configuration: 160x64 images (a 40x16 feature map), 5-frame clips, 16 patches a frame
 SMALL = ["train.synthetic=[driving_loop:60:5]", "train.synthetic_size=[160,64]", "train.clip_length=5",
-         "train.update_steps=8", "train.patches_per_frame=16", "train.edge_radius=2", "train.init_frames=3",
+         "train.update_steps=8", "train.init_iterations=4", "train.patches_per_frame=16", "train.edge_radius=2",
+         "train.init_frames=3",
          "train.match_dim=16", "train.context_dim=64", "runtime.threads=1", "runtime.device=cpu"]
 STEPS = 80  # measured: 1.57 -> 0.34 px (4.7x) in 80 steps, ~25 s on the 2-core CI machine
 

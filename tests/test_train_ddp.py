@@ -26,7 +26,8 @@ WORLD = "driving_loop:30:11"  # 30 frames, clips of 4 with stride <= 2 (span 7):
 STEPS = 2
 NPROC = 2
 SETS = [f"train.synthetic=[{WORLD}]", "train.synthetic_size=[160,64]", "train.clip_length=4",
-        "train.update_steps=3", "train.patches_per_frame=12", "train.edge_radius=2", "train.init_frames=3",
+        "train.update_steps=3", "train.init_iterations=1", "train.patches_per_frame=12", "train.edge_radius=2",
+        "train.init_frames=3",
         "train.freeze_prior_head_steps=100", "train.structure_only_steps=2", "train.checkpoint_every=1",
         "train.log_every=1", "train.tensorboard=false", "train.steps=100", "train.augment=false",
         "runtime.threads=1", "runtime.device=cpu"]

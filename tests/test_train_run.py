@@ -14,7 +14,8 @@ from dinovo_slam.errors import ConfigError, WeightsError
 from dinovo_slam.train.run import run_training, synthetic_sequences
 
 TINY = ["train.synthetic=[driving_loop:60:5]", "train.synthetic_size=[160,64]", "train.clip_length=4",
-        "train.update_steps=3", "train.patches_per_frame=12", "train.edge_radius=2", "train.init_frames=3",
+        "train.update_steps=3", "train.init_iterations=1", "train.patches_per_frame=12", "train.edge_radius=2",
+        "train.init_frames=3",
         "train.freeze_prior_head_steps=100", "train.structure_only_steps=2", "train.checkpoint_every=2",
         "train.log_every=1", "train.tensorboard=false", "train.steps=100", "train.augment=false",
         "runtime.threads=1", "runtime.device=cpu"]
@@ -77,7 +78,7 @@ def test_training_loss_decreases_on_a_small_clip(tmp_path):
     clip = ClipDataset([seq], clip_length=4, seed=0)[0]
     torch.manual_seed(0)
     net = build_net("dinovo", {"backbone": "tiny"})
-    obj = ObjectiveConfig(patches_per_frame=16, edge_radius=2, init_frames=3, iterations=3,
+    obj = ObjectiveConfig(patches_per_frame=16, edge_radius=2, init_frames=3, init_iterations=1, iterations=3,
                           structure_only_steps=10**6)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=3e-4)
     losses = []

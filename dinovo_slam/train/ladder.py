@@ -64,6 +64,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 @dataclass
 class FlowReport:
     """Flow error of one network over clips: per iteration (mean over clips), and how its weights rank edges."""
+    start_epe_per_iteration: list[float]  # before each update: what the update operator had to correct
     epe_per_iteration: list[float]
     reprojection_epe_per_iteration: list[float]
     final_epe: float
@@ -72,7 +73,8 @@ class FlowReport:
     edges: int
 
     def as_dict(self) -> dict:
-        return {"epe_per_iteration": [round(x, 4) for x in self.epe_per_iteration],
+        return {"start_epe_per_iteration": [round(x, 4) for x in self.start_epe_per_iteration],
+                "epe_per_iteration": [round(x, 4) for x in self.epe_per_iteration],
                 "reprojection_epe_per_iteration": [round(x, 4) for x in self.reprojection_epe_per_iteration],
                 "final_epe": round(self.final_epe, 4), "final_median": round(self.final_median, 4),
                 "weight_error_spearman": round(self.weight_error_spearman, 4),
@@ -84,11 +86,12 @@ def flow_report(net: nn.Module, clips: Sequence[Clip], obj: ObjectiveConfig, see
     if not traces or not traces[0]:
         raise ValueError("flow_report needs at least one clip and one update iteration")
     its = len(traces[0])
+    start = [float(np.nanmean([t[k].start_epe_px for t in traces])) for k in range(its)]
     epe = [float(np.nanmean([t[k].target_epe_px for t in traces])) for k in range(its)]
     rep = [float(np.nanmean([t[k].reprojection_epe_px for t in traces])) for k in range(its)]
     w = np.concatenate([t[-1].weight.numpy() for t in traces])
     e = np.concatenate([t[-1].error.numpy() for t in traces])
-    return FlowReport(epe, rep, epe[-1], float(np.median(e)), spearman(w, e), int(w.size))
+    return FlowReport(start, epe, rep, epe[-1], float(np.median(e)), spearman(w, e), int(w.size))
 
 
 @dataclass

@@ -3,7 +3,8 @@
 The unrolled frontend is DPVO's training graph: patches chosen grid-random on every frame, edges from each
 patch to the frames within `edge_radius` of its host, poses started at the second frame's pose (the first two
 are fixed at the ground truth, which also fixes the scale), inverse depths at 0.5 (the paper's
-initialisation); frames join one per iteration after the first `init_frames`. Each iteration: correlation ->
+initialisation); the first `init_frames` are optimised for `init_iterations` (DPVO: 8), then one frame
+joins per iteration. Each iteration: correlation ->
 update operator (flow correction, weight) -> two Gauss-Newton steps of the differentiable bundle adjustment.
 
 Losses (weights 10 / 0.1 / 10 in the paper), each iteration weighted by gamma^(iterations - 1 - k):
@@ -47,6 +48,7 @@ class ObjectiveConfig:
     selector_cell: int = 8
     edge_radius: int = 6  # edges from a patch to frames within this many frames of its host
     init_frames: int = 8
+    init_iterations: int = 8  # iterations on the initial frames before the next one joins (DPVO: 8)
     iterations: int = 18
     ba_iters: int = 2
     gamma: float = 0.9
@@ -101,6 +103,7 @@ def _edges(host: Tensor, n: int, radius: int, start: int = 0) -> tuple[Tensor, T
 class IterationTrace:
     """What one unrolled iteration measured (the learning ladder's figures; `clip_loss(trace=...)`).
 
+    `start_epe_px`: mean end-point error of the projections the iteration's update started from;
     `target_epe_px`: mean end-point error of the update operator's predicted correspondences (reprojection +
     delta) against the ground-truth induced flow, 1/4-resolution pixels, over the visible edges;
     `reprojection_epe_px`: the same for the reprojection after the bundle adjustment; `weight` / `error`:
@@ -108,6 +111,7 @@ class IterationTrace:
     """
     iteration: int
     edges: int
+    start_epe_px: float  # the projection the update started from (before its delta)
     target_epe_px: float
     reprojection_epe_px: float
     weight: Tensor
@@ -171,7 +175,7 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
 
     flow_losses, pose_losses, weights_last = [], [], None
     for it in range(cfg.iterations):
-        if it >= 1 and n < T:  # a new frame joins, its pose starts at the previous frame's estimate
+        if it >= cfg.init_iterations and n < T:  # a new frame joins, its pose starts at the previous frame's estimate
             poses = torch.cat([poses[:n], poses[n - 1:n], poses[n + 1:]]) if not structure_only else poses
             n += 1
             ni, nj, nk = _edges(host, n, cfg.edge_radius, start=n - 1)
@@ -206,8 +210,9 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
         if trace is not None:
             with torch.no_grad():
                 terr = (target - gt_small).norm(dim=-1)[ok]
-                trace.append(IterationTrace(it, int(ok.sum()), float(terr.mean()) if ok.any() else float("nan"),
-                                            float(err[ok].mean()) if ok.any() else float("nan"),
+                serr = (centre - gt_small).norm(dim=-1)[ok]
+                mean = lambda x: float(x.mean()) if x.numel() else float("nan")  # noqa: E731
+                trace.append(IterationTrace(it, int(ok.sum()), mean(serr), mean(terr), mean(err[ok]),
                                             weight.detach()[ok].float().mean(-1).cpu(), terr.float().cpu()))
         if not structure_only:
             pose_losses.append(_pose_error(poses, gt_cw, n))

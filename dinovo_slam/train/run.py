@@ -63,6 +63,7 @@ def objective_config(cfg: Config) -> ObjectiveConfig:
     t = cfg.train
     return ObjectiveConfig(patches_per_frame=t.patches_per_frame, selector_cell=cfg.frontend.selector_cell,
                            edge_radius=t.edge_radius, init_frames=min(t.init_frames, t.clip_length),
+                           init_iterations=t.init_iterations,
                            iterations=t.update_steps, ba_iters=cfg.frontend.ba_iters, pose_weight=t.pose_weight,
                            flow_weight=t.flow_weight, prior_weight_weight=t.prior_weight_weight,
                            structure_only_steps=t.structure_only_steps)
@@ -73,7 +74,8 @@ def training_architecture(t: TrainConfig, channels: bool = True) -> dict[str, An
     matching and context channels (what train.match_dim / train.context_dim replace)."""
     arch: dict[str, Any] = {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone}
     if channels:
-        arch.update({k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim)) if v is not None})
+        arch.update({k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim),
+                                       ("vit_patch", t.vit_patch)) if v is not None})
     return arch
 
 
@@ -82,9 +84,9 @@ def build_training_net(cfg: Config):
 
     t = cfg.train
     if t.init_weights:
-        if t.match_dim is not None or t.context_dim is not None:
-            raise ConfigError("train.match_dim / train.context_dim shape a network trained from scratch; "
-                              f"{t.init_weights} carries its own architecture (leave them null)")
+        if t.match_dim is not None or t.context_dim is not None or t.vit_patch is not None:
+            raise ConfigError("train.match_dim / train.context_dim / train.vit_patch shape a network trained "
+                              f"from scratch; {t.init_weights} carries its own architecture (leave them null)")
         net = load_net(t.init_weights, "dinovo", allow_untrained=True)
         log.info("starting from %s", t.init_weights)
     else:

@@ -1,0 +1,14 @@
+# The small learned frontend that `dinovo train -c train_cpu` trains on this project's synthetic worlds (a tiny
+# ViT + DPT, 32 matching / 128 context channels), run the way it was trained: 320x96 synthetic drives, 32
+# patches a frame, float32. Needs its weights: --weights FILE (benchmarks/learning_ladder.py track).
+# Thresholds in 1/4-resolution pixels are halved against the defaults (DPVO's, for ~640-px-wide images): the
+# same camera motion moves these 320-px-wide images half as many pixels.
+base: default            # DPVO's windows (the tiny network is cheap enough for them)
+frontend:
+  kind: dinovo
+  net: tiny
+  dtype: float32
+  patches_per_frame: 32
+  selector_cell: 8
+  keyframe_thresh: 7.5     # default 15
+  init_min_flow: 1.0       # default 2
