@@ -8,7 +8,7 @@
 overfit: a freshly initialised network of the training preset (`-c train_cpu`: the reduced network) is
 trained on ONE clip of a synthetic drive for --steps steps; the flow error of the update operator's predicted
 correspondences on that clip (dinovo_slam/train/ladder.py) is measured before, every --every steps and after.
-The rung asks for a 10x fall within a few hundred steps.
+The rung asks for a 10x fall within a few hundred steps of the smallest configuration (--smallest).
 
 generalise: the flow error and the weight/error rank correlation of a trained network (--weights) against an
 untrained one of the same architecture, on clips of drives whose seeds training never used (--seeds).
@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from dinovo_slam.config import load_config  # noqa: E402
 from dinovo_slam.train.clips import ClipDataset  # noqa: E402
-from dinovo_slam.train.ladder import flow_report, overfit  # noqa: E402
+from dinovo_slam.train.ladder import SMALLEST, SMALLEST_CLIP, flow_report, overfit  # noqa: E402
 from dinovo_slam.train.objective import clip_loss  # noqa: E402
 from dinovo_slam.train.run import (build_training_net, objective_config, synthetic_sequences,  # noqa: E402
                                   training_architecture)
@@ -67,15 +67,21 @@ def _machine() -> str:
 
 
 def cmd_overfit(args: argparse.Namespace) -> dict:
+    if args.smallest:
+        args.overrides = [*SMALLEST, *args.overrides]
     cfg = _config(args)
     torch.manual_seed(args.seed)
-    clip = _clips(cfg, [args.clip_world], 1, args.seed)[0]
+    if args.smallest:
+        roots = synthetic_sequences(cfg.train.synthetic, CACHE / "synthetic", cfg.train.synthetic_size)
+        clip = ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[SMALLEST_CLIP]
+    else:
+        clip = _clips(cfg, [args.clip_world], 1, args.seed)[0]
     net = build_training_net(cfg)
     obj = objective_config(cfg)
     res = overfit(net, clip, obj, args.steps, lr=args.lr, every=args.every, seed=args.seed,
-                  on_measure=lambda r: print(json.dumps(r), flush=True))
+                  ground_truth_poses=args.ground_truth_poses, on_measure=lambda r: print(json.dumps(r), flush=True))
     return {"rung": "overfit", "config": args.config, "overrides": args.overrides, "clip": clip.source,
-            "lr": args.lr, "machine": _machine(), **res.as_dict()}
+            "lr": args.lr, "ground_truth_poses": args.ground_truth_poses, "machine": _machine(), **res.as_dict()}
 
 
 def cmd_generalise(args: argparse.Namespace) -> dict:
@@ -96,11 +102,13 @@ def cmd_generalise(args: argparse.Namespace) -> dict:
     return out
 
 
-TRACK_VARIANTS: dict[str, list[str]] = {
-    "ours": ["frontend.kind=dinovo"],
-    "ours_random": ["frontend.kind=dinovo", "frontend.selector=random"],
-    "ours_wo_depth": ["frontend.kind=dinovo", "frontend.depth_prior=false"],
-    "classical": ["frontend.kind=classical"],
+# variant -> (run preset, None = --preset; overrides). The classical frontend runs its own preset: at the default
+# selector cell (8) a 320x96 image offers it only ~30 patches, too few for its two-view initialisation.
+TRACK_VARIANTS: dict[str, tuple[str | None, list[str]]] = {
+    "ours": (None, ["frontend.kind=dinovo"]),
+    "ours_random": (None, ["frontend.kind=dinovo", "frontend.selector=random"]),
+    "ours_wo_depth": (None, ["frontend.kind=dinovo", "frontend.depth_prior=false"]),
+    "classical": ("default", ["frontend.kind=classical", "frontend.selector_cell=4"]),
 }
 
 
@@ -129,8 +137,9 @@ def cmd_track(args: argparse.Namespace) -> dict:
     for seed, root in zip(args.seeds, roots):
         for name in args.variants:
             out = CACHE / "track" / f"{name}-s{seed}"
+            preset, overrides = TRACK_VARIANTS[name]
             row = {"variant": name, "seed": seed,
-                   **_run_drive(root, out, args.preset, TRACK_VARIANTS[name] + args.run_overrides, args.weights,
+                   **_run_drive(root, out, preset or args.preset, overrides + args.run_overrides, args.weights,
                                 args.threads[0])}
             rows.append(row)
             print(json.dumps(row), flush=True)
@@ -196,6 +205,10 @@ def main() -> None:
             p.add_argument("--steps", type=int, default=300)
             p.add_argument("--every", type=int, default=25)
             p.add_argument("--lr", type=float, default=1e-3)
+            p.add_argument("--smallest", action="store_true",
+                           help="the smallest configuration (dinovo_slam.train.ladder.SMALLEST) and its clip")
+            p.add_argument("--ground-truth-poses", action="store_true",
+                           help="every pose given (the structure-only phase): the update operator and depths only")
         if name == "generalise":
             p.add_argument("--weights", type=Path, required=True)
             p.add_argument("--world", default="driving_loop")

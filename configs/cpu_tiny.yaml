@@ -3,7 +3,7 @@
 # patches a frame, float32. Needs its weights: --weights FILE (benchmarks/learning_ladder.py track).
 # Thresholds in 1/4-resolution pixels are halved against the defaults (DPVO's, for ~640-px-wide images): the
 # same camera motion moves these 320-px-wide images half as many pixels.
-base: default            # DPVO's windows (the tiny network is cheap enough for them)
+base: cpu                # its short windows: training's edges span at most 3 clip members (edge_radius)
 frontend:
   kind: dinovo
   net: tiny
@@ -12,3 +12,5 @@ frontend:
   selector_cell: 8
   keyframe_thresh: 7.5     # default 15
   init_min_flow: 1.0       # default 2
+runtime:
+  threads: 1               # a small network: one thread, the other core for the map worker

@@ -17,6 +17,7 @@ train:
   lr: 5.0e-4
   pose_weight: 0.0         # flow loss only: at 10 (the paper's) the pose loss stalled the flow error at ~2 px
                            # (benchmarks/RESULTS.md, eleventh round); the flow loss sees the estimated poses
+  depth_weight: 1.0        # the tiny ViT has no Depth Anything head: without depth supervision it predicts none
   clip_length: 7
   update_steps: 10
   init_iterations: 5       # the first 4 frames converge for 5 iterations, then 3 join, then 2 more

@@ -173,6 +173,9 @@ class TrainConfig(Section):
     update_steps: int = Field(18, ge=1)
     pose_weight: float = Field(10.0, ge=0.0)
     flow_weight: float = Field(0.1, ge=0.0)
+    depth_weight: float = Field(0.0, ge=0.0, description="scale-invariant L1 of the inverse depth head against "
+                                "the ground truth; 0 = the paper (its depth head is Depth Anything v2's); a "
+                                "network trained from scratch needs it for the depth prior")
     prior_weight_weight: float = Field(10.0, ge=0.0)
     freeze_prior_head_steps: int = Field(5000, ge=0)
     structure_only_steps: int = Field(1000, ge=0)

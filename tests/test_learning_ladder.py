@@ -10,22 +10,18 @@ import torch
 
 from dinovo_slam.config import load_config
 from dinovo_slam.train.clips import ClipDataset
-from dinovo_slam.train.ladder import flow_report, overfit, spearman
+from dinovo_slam.train.ladder import SMALLEST, SMALLEST_CLIP, flow_report, overfit, spearman
 from dinovo_slam.train.run import build_training_net, objective_config, synthetic_sequences
 
-# the smallest configuration: 160x64 images (a 40x16 feature map), 5-frame clips, 16 patches a frame
-SMALL = ["train.synthetic=[driving_loop:60:5]", "train.synthetic_size=[160,64]", "train.clip_length=5",
-         "train.update_steps=8", "train.init_iterations=4", "train.patches_per_frame=16", "train.edge_radius=2",
-         "train.init_frames=3",
-         "train.match_dim=16", "train.context_dim=64", "runtime.threads=1", "runtime.device=cpu"]
-STEPS = 80  # measured: 1.57 -> 0.34 px (4.7x) in 80 steps, ~25 s on the 2-core CI machine
+SMALL = [*SMALLEST, "runtime.threads=1"]
+STEPS = 80  # measured: 1.87 -> 0.38 px (4.9x) in 80 steps (learning_ladder.py overfit --smallest --ground-truth-poses)
 
 
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
     cfg = load_config("train_cpu", SMALL)
     roots = synthetic_sequences(cfg.train.synthetic, tmp_path_factory.mktemp("ladder"), cfg.train.synthetic_size)
-    return cfg, ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[10]
+    return cfg, ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[SMALLEST_CLIP]
 
 
 def test_overfitting_one_clip_halves_the_untrained_flow_error(clip):

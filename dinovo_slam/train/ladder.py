@@ -26,6 +26,15 @@ from .objective import IterationTrace, ObjectiveConfig, clip_loss
 
 MEASURE_STEP = 10**9  # a step beyond any structure-only phase: poses are estimated, not given
 
+# The smallest configuration (overrides of `-c train_cpu`): 160x64 images (a 40x16 feature map), 5-frame clips,
+# 16 patches a frame, 8 update iterations (4 on the first 3 frames), 16 matching / 64 context channels; and
+# the clip the first rung overfits (clip 10 of a 60-frame drive).
+SMALLEST = ["train.synthetic=[driving_loop:60:5]", "train.synthetic_size=[160,64]", "train.clip_length=5",
+            "train.update_steps=8", "train.init_iterations=4", "train.patches_per_frame=16",
+            "train.edge_radius=2", "train.init_frames=3", "train.match_dim=16", "train.context_dim=64",
+            "runtime.device=cpu"]
+SMALLEST_CLIP = 10
+
 
 def flow_trace(net: nn.Module, clip: Clip, obj: ObjectiveConfig, seed: int = 0) -> list[IterationTrace]:
     """One unrolled pass of the objective on `clip` without gradients: what each iteration measured (poses

@@ -11,6 +11,8 @@ Losses (weights 10 / 0.1 / 10 in the paper), each iteration weighted by gamma^(i
 - pose: geodesic error (translation + rotation) of the relative poses of all active frame pairs (clamped);
 - flow: distance of every edge's reprojected patch centre from the ground-truth correspondence (poses and depth
   give it), where the point is in front of the target camera and inside its image;
+- inverse depth (only with `depth_weight` > 0, not in the paper: a network trained from scratch has no
+  Depth Anything head): scale-invariant L1 against the ground truth (`_depth_loss`);
 - prior weight (distillation): the prior head at each patch against the posterior weights the update operator
   gives the patch's projections into its neighbouring frames (host +- 1) at the last iteration; patches with no
   such edge (zero weight) are dropped, and of the patches whose target is below 0.1, one tenth is kept as
@@ -55,6 +57,7 @@ class ObjectiveConfig:
     pose_weight: float = 10.0
     flow_weight: float = 0.1
     prior_weight_weight: float = 10.0
+    depth_weight: float = 0.0  # the inverse depth head against the ground truth (0: the paper, see _depth_loss)
     structure_only_steps: int = 1000
 
 
@@ -224,12 +227,38 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
     loss_pose = sum(g * l for g, l in zip(decay, pose_losses)) if pose_losses else loss_flow * 0
     loss_pw = _prior_weight_loss(prior_pred, weights_last, ii, jj, kk, host, M, generator)
     loss = cfg.pose_weight * loss_pose + cfg.flow_weight * loss_flow + cfg.prior_weight_weight * loss_pw
+    loss_depth = _depth_loss(feats.idepth, depths) if cfg.depth_weight > 0 and feats.idepth is not None else None
+    if loss_depth is not None:
+        loss = loss + cfg.depth_weight * loss_depth
     with torch.no_grad():
         final_flow = float(flow_losses[-1])
         pose_final = float(_pose_error(poses, gt_cw, T))
     return loss, {"pose": float(loss_pose.detach()), "flow": float(loss_flow.detach()),
                   "prior_weight": float(loss_pw.detach()),
+                  "depth": float(loss_depth.detach()) if loss_depth is not None else 0.0,
                   "flow_px_last": final_flow, "pose_err_last": pose_final, "edges": float(ii.numel())}
+
+
+def _depth_loss(pred: Tensor, depths: Tensor) -> Tensor:
+    """Mean |p / mean(p) - g / mean(g)| over the map pixels with ground truth, per frame: the predicted inverse
+    depth `pred` (T, 1, h, w) against the ground truth (T, H, W metres, 0 = none) averaged into the 1/4 grid.
+    Scale-invariant because the frontend only uses the prediction up to a scale (its depth prior rescales it
+    to the window's depths). The paper's depth head is Depth Anything v2's and needs no such loss; a network
+    trained from scratch has no depth at all without it."""
+    valid_full = (depths > 0).to(pred.dtype)[:, None]
+    inv = torch.where(depths > 0, 1.0 / depths.clamp(min=1e-6), torch.zeros_like(depths)).to(pred.dtype)[:, None]
+    cover = torch.nn.functional.avg_pool2d(valid_full, STRIDE)
+    gt = torch.nn.functional.avg_pool2d(inv, STRIDE) / cover.clamp(min=1e-6)
+    h, w = pred.shape[-2:]
+    gt, valid = gt[..., :h, :w], (cover > 0.5)[..., :h, :w]
+    if not valid.any():
+        return pred.sum() * 0
+    v = valid.to(pred.dtype)
+    count = v.sum(dim=(1, 2, 3), keepdim=True).clamp(min=1)
+    p_mean = (pred * v).sum(dim=(1, 2, 3), keepdim=True) / count
+    g_mean = (gt * v).sum(dim=(1, 2, 3), keepdim=True) / count
+    err = (pred / p_mean.clamp(min=1e-6) - gt / g_mean.clamp(min=1e-6)).abs()
+    return err[valid].mean()
 
 
 def _prior_weight_loss(prior_pred: Tensor | None, last: tuple[Tensor, Tensor] | None, ii: Tensor, jj: Tensor,

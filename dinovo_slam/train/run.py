@@ -66,6 +66,7 @@ def objective_config(cfg: Config) -> ObjectiveConfig:
                            init_iterations=t.init_iterations,
                            iterations=t.update_steps, ba_iters=cfg.frontend.ba_iters, pose_weight=t.pose_weight,
                            flow_weight=t.flow_weight, prior_weight_weight=t.prior_weight_weight,
+                           depth_weight=t.depth_weight,
                            structure_only_steps=t.structure_only_steps)
 
 
@@ -91,6 +92,9 @@ def build_training_net(cfg: Config):
         log.info("starting from %s", t.init_weights)
     else:
         net = build_net("dinovo", training_architecture(t))
+        # the inverse depth head ends in a ReLU; at random initialisation its output was 0 at every pixel (a
+        # dead ReLU has no gradient, so the depth loss could never start): a positive bias lets it learn
+        torch.nn.init.constant_(net.extractor.depth_head.output_conv2[2].bias, 1.0)
         if t.backbone == "vits14":
             log.warning("training the ViT-S network from random weights; the paper starts from Depth Anything v2 "
                         "(train.init_weights=depth_anything_v2_vits.pth)")
