@@ -15,7 +15,8 @@ untrained one of the same architecture, on clips of drives whose seeds training 
 
 track: `dinovo run` on unseen 150-frame drives (--seeds; none used in training) with the trained network as
 Ours (adaptive selector), Ours(random) (random patches), Ours(w/o depth) (every patch starts at the constant
-inverse depth, no depth prior) and the classical frontend, each in its own process: ATE (Sim(3)), % of path,
+inverse depth, no depth prior) and the classical frontend, each in its own process, and the preset driven by
+the ground-truth flow oracle (what its geometry reaches with every flow right): ATE (Sim(3)), % of path,
 fps. The rung asks for ATE <= 2 % of the path.
 
 speed: seconds per training step of the preset's network, the full architecture (match 128, context 384)
@@ -109,7 +110,19 @@ TRACK_VARIANTS: dict[str, tuple[str | None, list[str]]] = {
     "ours_random": (None, ["frontend.kind=dinovo", "frontend.selector=random"]),
     "ours_wo_depth": (None, ["frontend.kind=dinovo", "frontend.depth_prior=false"]),
     "classical": ("default", ["frontend.kind=classical", "frontend.selector_cell=4"]),
+    # the learned frontend's geometry with every flow right (frontend/oracle.py): what the preset can reach
+    "oracle": (None, []),
 }
+
+
+def _run_oracle(data: Path, preset: str) -> dict:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from frontend_oracle_accuracy import run_preset
+
+    r = run_preset(preset, data, [])
+    return {"status": "ok", "initialized": True, "frames": r["frames"], "keyframes": r["keyframes"],
+            "ate_rmse_m": r["ate_rmse_m"], "path_length_m": r["path_length_m"],
+            "ate_percent_of_path": r["ate_percent_of_path"], "fps": r["frames"] / r["wall_s"]}
 
 
 def _run_drive(data: Path, out: Path, preset: str, overrides: list[str], weights: Path | None,
@@ -138,9 +151,12 @@ def cmd_track(args: argparse.Namespace) -> dict:
         for name in args.variants:
             out = CACHE / "track" / f"{name}-s{seed}"
             preset, overrides = TRACK_VARIANTS[name]
-            row = {"variant": name, "seed": seed,
-                   **_run_drive(root, out, preset or args.preset, overrides + args.run_overrides, args.weights,
-                                args.threads[0])}
+            if name == "oracle":
+                result = _run_oracle(root, preset or args.preset)
+            else:
+                result = _run_drive(root, out, preset or args.preset, overrides + args.run_overrides, args.weights,
+                                    args.threads[0])
+            row = {"variant": name, "seed": seed, **result}
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {}
