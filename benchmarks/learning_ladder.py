@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from dinovo_slam.config import load_config  # noqa: E402
 from dinovo_slam.train.clips import ClipDataset  # noqa: E402
-from dinovo_slam.train.ladder import SMALLEST, SMALLEST_CLIP, flow_report, overfit  # noqa: E402
+from dinovo_slam.train.ladder import SMALLEST, flow_report, overfit, smallest_clip  # noqa: E402
 from dinovo_slam.train.objective import clip_loss  # noqa: E402
 from dinovo_slam.train.run import (build_training_net, objective_config, synthetic_sequences,  # noqa: E402
                                   training_architecture)
@@ -73,8 +73,7 @@ def cmd_overfit(args: argparse.Namespace) -> dict:
     cfg = _config(args)
     torch.manual_seed(args.seed)
     if args.smallest:
-        roots = synthetic_sequences(cfg.train.synthetic, CACHE / "synthetic", cfg.train.synthetic_size)
-        clip = ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[SMALLEST_CLIP]
+        clip = smallest_clip(cfg, CACHE / "synthetic")
     else:
         clip = _clips(cfg, [args.clip_world], 1, args.seed)[0]
     net = build_training_net(cfg)
@@ -116,8 +115,7 @@ TRACK_VARIANTS: dict[str, tuple[str | None, list[str]]] = {
 
 
 def _run_oracle(data: Path, preset: str) -> dict:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from frontend_oracle_accuracy import run_preset
+    from frontend_oracle_accuracy import run_preset  # this script's folder is on sys.path (run as a script)
 
     r = run_preset(preset, data, [])
     return {"status": "ok", "initialized": True, "frames": r["frames"], "keyframes": r["keyframes"],

@@ -9,9 +9,8 @@ import pytest
 import torch
 
 from dinovo_slam.config import load_config
-from dinovo_slam.train.clips import ClipDataset
-from dinovo_slam.train.ladder import SMALLEST, SMALLEST_CLIP, flow_report, overfit, spearman
-from dinovo_slam.train.run import build_training_net, objective_config, synthetic_sequences
+from dinovo_slam.train.ladder import SMALLEST, flow_report, overfit, smallest_clip, spearman
+from dinovo_slam.train.run import build_training_net, objective_config
 
 SMALL = [*SMALLEST, "runtime.threads=1"]
 STEPS = 80  # measured: 1.87 -> 0.38 px (4.9x) in 80 steps (learning_ladder.py overfit --smallest --ground-truth-poses)
@@ -20,8 +19,7 @@ STEPS = 80  # measured: 1.87 -> 0.38 px (4.9x) in 80 steps (learning_ladder.py o
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
     cfg = load_config("train_cpu", SMALL)
-    roots = synthetic_sequences(cfg.train.synthetic, tmp_path_factory.mktemp("ladder"), cfg.train.synthetic_size)
-    return cfg, ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[SMALLEST_CLIP]
+    return cfg, smallest_clip(cfg, tmp_path_factory.mktemp("ladder"))
 
 
 def test_overfitting_one_clip_halves_the_untrained_flow_error(clip):

@@ -16,13 +16,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from .clips import Clip
+from ..config import Config
+from .clips import Clip, ClipDataset
 from .objective import IterationTrace, ObjectiveConfig, clip_loss
+from .run import synthetic_sequences
 
 MEASURE_STEP = 10**9  # a step beyond any structure-only phase: poses are estimated, not given
 
@@ -34,6 +37,12 @@ SMALLEST = ["train.synthetic=[driving_loop:60:5]", "train.synthetic_size=[160,64
             "train.edge_radius=2", "train.init_frames=3", "train.match_dim=16", "train.context_dim=64",
             "runtime.device=cpu"]
 SMALLEST_CLIP = 10
+
+
+def smallest_clip(cfg: Config, cache: Path) -> Clip:
+    """The clip the first rung overfits, for `cfg` loaded with `SMALLEST` (its drive rendered into `cache`)."""
+    roots = synthetic_sequences(cfg.train.synthetic, cache, cfg.train.synthetic_size)
+    return ClipDataset(roots, clip_length=cfg.train.clip_length, augmentation=None, seed=0)[SMALLEST_CLIP]
 
 
 def flow_trace(net: nn.Module, clip: Clip, obj: ObjectiveConfig, seed: int = 0) -> list[IterationTrace]:
