@@ -83,7 +83,7 @@ FAR_DEPTH_RATIO = 30.0
 MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
-ROOT_FRAMES = 20  # newest frames kept at the root of the Bayes tree by a retirement (not the removed ones)
+ROOT_FRAMES = 20  # newest frames kept at the Bayes tree's root by retirements and rebuilds (_root_params)
 ANCHOR_FRAMES = 2  # oldest frames left in iSAM2 after a retirement, held at their estimate (gauge and scale)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
@@ -580,13 +580,11 @@ class IsamBackend:
         for f in op.factors:
             graph.push_back(f)
         t0 = time.perf_counter()
-        params = gtsam.ISAM2UpdateParams()
+        if self.cfg.retire_by_rebuild:
+            self._retire_rebuild(op, old, poses, hs)
+            return
+        params = self._root_params()  # iSAM2 would put the removed factors' variables at the root
         params.removeFactorIndices = slots
-        if ROOT_FRAMES:  # keep the newest frames at the root (iSAM2 would put the removed factors' there)
-            keys = gtsam.KeyGroupMap()
-            for f in sorted(self._frames)[-ROOT_FRAMES:]:
-                keys.insert2(X(f), 1)
-            params.constrainedKeys = keys
         try:
             result = self._isam.update(graph, gtsam.Values(), params)
         except Exception as exc:  # gtsam raises RuntimeError subclasses: rebuild without the removed factors
@@ -610,6 +608,19 @@ class IsamBackend:
             if f in self._frames:  # pragma: no cover - every factor of a retired frame was removed
                 log.warning("retire: frame %d still has factors in iSAM2", f)
         self._record(op.record, time.perf_counter() - t0, len(op.handles))
+
+    def _retire_rebuild(self, op: _Op, old: list[int], poses: Mapping[int, np.ndarray], hs: np.ndarray) -> None:
+        """`_apply_retire` by a rebuild: iSAM2 afresh from the factors that stay (and the anchors), linearised
+        at the current estimate. One batch elimination of the active region, whatever was removed."""
+        before = {X(f) for f in self._frames} | {L(p) for p in self._landmarks}
+        values = self._isam.calculateEstimate()
+        self._h_slot[hs] = -1
+        self._num_factors -= int(hs.size)
+        self._rebuild(values, {}, kind="retire", extra=dict(zip(op.handles, op.factors)))
+        present = self._isam.getLinearizationPoint()
+        self._drop_variables([k for k in before if not present.exists(k)])
+        for f in old:
+            self._retired[f] = poses[f]
 
     def _drop_variables(self, keys: Iterable[int]) -> None:
         """iSAM2 side: these variables left the graph (their last factor was removed)."""
@@ -1240,7 +1251,7 @@ class IsamBackend:
             if missing:
                 raise BackendError(f"rebuild: no value for {[gtsam.Symbol(k).string() for k in missing[:5]]}")
             try:
-                result = isam.update(graph, _subset(values, keys))
+                result = isam.update(graph, _subset(values, keys), self._root_params(keys))
             except Exception as exc:
                 msg = " ".join(str(exc).split())
                 m = _SYMBOL_RE.search(str(exc))
@@ -1254,6 +1265,18 @@ class IsamBackend:
             break
         self._isam = isam
         self._record(kind, time.perf_counter() - t0, int(graph.size()))
+
+    def _root_params(self, keys: set[int] | None = None) -> gtsam.ISAM2UpdateParams:
+        """Update parameters that keep the newest ROOT_FRAMES frames at the Bayes tree's root: the next
+        batches touch them, and a batch re-eliminates the path from what it touches to the root."""
+        params = gtsam.ISAM2UpdateParams()
+        newest = [X(f) for f in sorted(self._frames)[-ROOT_FRAMES:] if keys is None or X(f) in keys]
+        if newest:
+            group = gtsam.KeyGroupMap()
+            for k in newest:
+                group.insert2(k, 1)
+            params.constrainedKeys = group
+        return params
 
     def _drop_landmark(self, pid: int, live: np.ndarray, reason: str) -> None:
         """Leave a landmark out of a rebuild: its factors leave the graph (recorded as failures)."""

@@ -97,6 +97,10 @@ class BackendConfig(Section):
     freeze_every: int = Field(50, ge=1, description="with active_keyframes: keyframes between two retirements "
                               "(fewer, larger retirements cost less in all: the 4,500-frame tour spent 295 s "
                               "retiring every 10, 215 s every 50)")
+    retire_by_rebuild: bool = Field(
+        False, description="with active_keyframes: a retirement builds iSAM2 afresh from the factors that stay, "
+                           "at the current estimate, instead of removing the retiring factors in an update "
+                           "(gtsam's removal re-scans the Bayes tree's orphans once per removed clique)")
     landmark_prior_px: float | None = Field(
         None, gt=0.0, description="strength of each landmark's weak prior, as pixels of one observation "
                                   "(null: 2000, backend/factors.py); 200 keeps iSAM2 solvable after loop "
@@ -132,6 +136,12 @@ class LoopConfig(Section):
         0.1, gt=0.0, description="a loop may move its frames by at most this fraction of the path between them")
     max_drift_deg: float = Field(10.0, gt=0.0, description="a loop may turn its frames by at most this")
     max_scale_drift: float = Field(1.5, gt=1.0, description="a loop's Sim(3) scale must lie in [1/x, x]")
+    correct_min_steps: float = Field(
+        1.0, ge=0.0, description="a loop (classical, or proximity to a retired frame) with which the map already "
+                                 "agrees to within this many keyframe steps (median distance between consecutive "
+                                 "keyframes) and correct_min_deg goes in as a constraint only, without a pose "
+                                 "graph and re-seed of the whole map; 0: every loop corrects the map")
+    correct_min_deg: float = Field(1.0, ge=0.0, description="see correct_min_steps")
     proximity_max_edges: int = Field(3000, ge=1, description="proximity edges inserted per update (bounds "
                                                             "its iSAM2 cost)")
     proximity_max_pairs: int = Field(8, ge=1, description="frame pairs linked per proximity round")

@@ -8,7 +8,8 @@ dinovo_slam/map_process.py; costs in benchmarks/loop_closure.py):
 2. `observe_batch(batch)`: remembers where each patch was observed (frame, pixel): map depths for ORB
    keypoints come from these observations and the backend's points.
 3. `after_update(backend, on_correction)`: keyframes whose own patches are now in the backend are processed
-   in order: retrieval -> temporal consistency -> verification -> plausibility -> Sim(3) pose graph ->
+   in order: retrieval -> temporal consistency -> verification -> plausibility -> (a loop the map already
+   agrees with, `loop.correct_min_steps`: its pose constraint only) -> Sim(3) pose graph ->
    `backend.reseed` + a robust pose constraint in the backend + `on_correction(before, after)` (the
    backend's poses before and after: the caller moves the frontend window with them; while
    `corrections_allowed` is False no classical loop is closed); and every
@@ -47,7 +48,7 @@ LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a 
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
 LOOP_TRANS_SIGMA_MIN = 0.05  # map units
 INCONSISTENT_FACTOR = 3.0  # a kept loop whose error exceeds this times the plausibility bound is removed
-RETIRED_LINK_CORRECT = 0.05  # map units: proximity pairs to retired frames that disagree more correct the map
+AGREE_SCALE = 1.05  # a classical loop whose Sim(3) scale is within this factor of 1 can agree with the map
 LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree
 
 
@@ -76,13 +77,14 @@ class AcceptedLoop:
     correction_deg: float
     factor_ids: list[int] = field(default_factory=list)
     removed: bool = False
+    corrected: bool = True  # False: it agreed with the map and went in as a constraint, without a pose graph
 
     def as_dict(self, metres_per_unit: float | None = None) -> dict[str, Any]:
         c = self.constraint
         out = dict(frame_i=c.frame_i, frame_j=c.frame_j, inliers=c.inliers, source=c.source,
                    score=round(self.score, 4), scale=round(float(c.scale), 5),
                    correction_map_units=round(self.correction_map, 4), correction_deg=round(self.correction_deg, 3),
-                   removed=self.removed)
+                   corrected=self.corrected, removed=self.removed)
         if metres_per_unit is not None:  # known with ground truth (the Sim(3) alignment's scale)
             out["correction_m"] = round(self.correction_map * metres_per_unit, 4)
         return out
@@ -238,6 +240,12 @@ class LoopCloser:
             self.rejected.append(dict(frame_i=old, frame_j=new, reason=why, inliers=c.inliers))
             return False
         t0 = time.perf_counter()
+        if self._agrees(backend, c):
+            self._accept(backend, c, score)
+            self.timings["agreeing_loop"].append(time.perf_counter() - t0)
+            self.classical.reset_streak()
+            self._since_loop = 1  # the cooldown runs, but no proximity round at once: nothing moved
+            return True
         ok = self._correct(backend, on_correction, c, score)
         self.timings["correction"].append(time.perf_counter() - t0)
         if not ok:
@@ -275,6 +283,39 @@ class LoopCloser:
         if dr > max_r:
             return f"rotation disagreement {dr:.1f} deg > {max_r:.1f} deg"
         return ""
+
+    def _agrees(self, backend, c: LoopConstraint) -> bool:
+        """Whether the map already agrees with the loop to within `loop.correct_min_steps` keyframe steps
+        (the median distance between consecutive keyframes from frame i to frame j: scale-free, unlike map
+        units) and `loop.correct_min_deg` degrees. Such a loop needs no pose graph and no re-seed of the
+        whole map: its constraint in iSAM2 (a prior on the new frame where the old one is retired) absorbs
+        it. A revisit closes a loop every few keyframes, and after the first correction most agree."""
+        if self.cfg.correct_min_steps <= 0:
+            return False
+        if c.measures_scale and not (1 / AGREE_SCALE <= c.scale <= AGREE_SCALE):
+            return False
+        poses = backend.poses_wc([f for f in backend.frame_ids() if c.frame_i <= f <= c.frame_j])
+        return self._agrees_in(poses, c)
+
+    def _agrees_in(self, poses: dict[int, np.ndarray], c: LoopConstraint) -> bool:
+        dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
+        return dt <= self.cfg.correct_min_steps * self._keyframe_step(poses) and dr <= self.cfg.correct_min_deg
+
+    @staticmethod
+    def _keyframe_step(poses: dict[int, np.ndarray]) -> float:
+        centres = np.array([poses[f][:3, 3] for f in sorted(poses)])
+        if len(centres) < 2:
+            return 0.0
+        return float(np.median(np.linalg.norm(np.diff(centres, axis=0), axis=1)))
+
+    def _accept(self, backend, c: LoopConstraint, score: float) -> None:
+        """A loop the map agrees with: its robust pose constraint alone; it joins later pose graphs."""
+        c = self._stamped(backend, c)
+        loop = AcceptedLoop(c, score, 0.0, 0.0, corrected=False)
+        loop.factor_ids = list(backend.add_pose_constraints([self._loop_factor(c)]))
+        self.loops.append(loop)
+        log.info("loop accepted %d-%d (%s, %d inliers, score %.3f): agrees with the map, no correction",
+                 c.frame_i, c.frame_j, c.source, c.inliers, score)
 
     # --- correction ---------------------------------------------------------------------------------
     def _correct(self, backend, on_correction: CorrectionHandler | None, c: LoopConstraint, score: float) -> bool:
@@ -345,7 +386,10 @@ class LoopCloser:
             return
         worst = max(self._disagreement(poses[c.frame_i], poses[c.frame_j], c)[0] for c, _, _ in keep)
         factors = [(c.frame_i, c.frame_j, rel.T_ij, rel.covariance, True) for c, rel, _ in keep]
-        if worst <= RETIRED_LINK_CORRECT or not self.corrections_allowed:
+        span = backend.poses_wc([f for f in backend.frame_ids()
+                                 if min(c.frame_i for c, _, _ in keep) <= f <= max(c.frame_j for c, _, _ in keep)])
+        agree = self.cfg.correct_min_steps > 0 and all(self._agrees_in(span, c) for c, _, _ in keep)
+        if agree or not self.corrections_allowed:
             ids = backend.add_pose_constraints(factors)  # priors on the new frames: the map agrees already
         else:
             t0 = time.perf_counter()

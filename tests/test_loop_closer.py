@@ -126,6 +126,9 @@ class FakeBackend:
         self.constraints.append((i, j))
         return [len(self.constraints) - 1]
 
+    def add_pose_constraints(self, constraints) -> list[int]:
+        return [self.add_pose_constraint(*c)[0] for c in constraints]
+
     def remove_factors(self, ids) -> None:
         self.removed += list(ids)
 
@@ -167,7 +170,10 @@ def test_the_true_revisit_is_closed(run) -> None:
     assert closer.loops, closer.rejected[-5:]
     c = closer.loops[0].constraint
     assert c.frame_j >= 120 and c.frame_i < BLOCK
-    assert backend.reseeds == len(closer.loops) and len(backend.constraints) == len(closer.loops)
+    # every loop is a constraint; only those the map disagreed with re-seeded it (the first one at least)
+    assert closer.loops[0].corrected
+    assert backend.reseeds == sum(l.corrected for l in closer.loops)
+    assert len(backend.constraints) == len(closer.loops)
     # the correction undid the drift at the revisit: the loop's frames now sit where ground truth has them
     rel = np.linalg.inv(backend.poses[c.frame_i]) @ backend.poses[c.frame_j]
     assert np.linalg.norm(rel[:3, 3]) < 0.3
@@ -213,3 +219,27 @@ def test_conflicting_loops_keep_the_better_supported_one() -> None:
     assert closer._correct(backend, None, loop(114, 1.25, 90), 0.5)
     assert closer.loops[0].removed and backend.removed == closer.loops[0].factor_ids
     assert not closer.loops[1].removed
+
+
+def test_a_loop_the_map_agrees_with_needs_no_correction() -> None:
+    """A revisit closes loops every few keyframes; once the map agrees with a loop to within
+    loop.correct_min_steps keyframe steps, it goes in as a constraint without a pose graph and re-seed."""
+    from dinovo_slam.types import LoopConstraint
+
+    backend = FakeBackend()
+    for k in range(0, 120, 2):
+        backend.poses[k] = gt_pose(k)
+    rel = np.linalg.inv(gt_pose(0)) @ gt_pose(110)
+
+    def loop(offset: float) -> LoopConstraint:  # the true relative pose, its translation moved sideways
+        return LoopConstraint(0, 110, rel[:3, :3], rel[:3, 3] + [offset, 0.0, 0.0], 1.0, 40, "classical")
+
+    closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
+    step = 2 * STEP  # every other keyframe is in the map
+    assert closer._agrees(backend, loop(0.5 * step)) and not closer._agrees(backend, loop(3.0 * step))
+    off = LoopCloser(LoopConfig(classical=True, correct_min_steps=0.0), INTR, optimize_pose_graph)
+    assert not off._agrees(backend, loop(0.0))  # 0: every loop corrects the map
+
+    closer._accept(backend, loop(0.5 * step), 0.5)
+    assert backend.reseeds == 0 and backend.constraints == [(0, 110)]
+    assert not closer.loops[0].corrected and closer.summary()[0]["corrected"] is False
