@@ -84,6 +84,11 @@ MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs 
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
 ROOT_FRAMES = 20  # newest frames kept at the Bayes tree's root by retirements and rebuilds (_root_params)
+# Gauss-Newton steps of a re-seed (each one batch elimination). The re-seeded values move every landmark
+# rigidly with its host, far from the optimum; after one step, iSAM2's next relinearisation check
+# (relinearize_skip updates later) re-linearised most of the map in a single batch update (4,500-frame tour:
+# the 9th batch after each re-seed took 2.1 s on average, 12 s at most)
+RESEED_STEPS = 2
 ANCHOR_FRAMES = 2  # oldest frames left in iSAM2 after a retirement, held at their estimate (gauge and scale)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
@@ -437,6 +442,8 @@ class IsamBackend:
                 cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
             self._rebuild(values, replace, kind="reseed", extra=dict(zip(cop.handles, cop.factors)))
+            for _ in range(RESEED_STEPS - 1):
+                self._rebuild(self._isam.calculateEstimate(), {}, kind="reseed")
             self._initial = values
             with self._plan_lock:
                 self._p_last_guess.update(poses)

@@ -137,11 +137,15 @@ class LoopConfig(Section):
     max_drift_deg: float = Field(10.0, gt=0.0, description="a loop may turn its frames by at most this")
     max_scale_drift: float = Field(1.5, gt=1.0, description="a loop's Sim(3) scale must lie in [1/x, x]")
     correct_min_steps: float = Field(
-        1.0, ge=0.0, description="a loop (classical, or proximity to a retired frame) with which the map already "
+        3.0, ge=0.0, description="a loop (classical, or proximity to a retired frame) with which the map already "
                                  "agrees to within this many keyframe steps (median distance between consecutive "
-                                 "keyframes) and correct_min_deg goes in as a constraint only, without a pose "
-                                 "graph and re-seed of the whole map; 0: every loop corrects the map")
-    correct_min_deg: float = Field(1.0, ge=0.0, description="see correct_min_steps")
+                                 "keyframes), correct_min_deg and correct_min_scale goes in as a constraint only, "
+                                 "without a pose graph and re-seed of the whole map; 0: every loop corrects it")
+    correct_min_deg: float = Field(2.0, ge=0.0, description="see correct_min_steps")
+    correct_min_scale: float = Field(
+        1.15, ge=1.0, description="see correct_min_steps: a classical loop's Sim(3) scale within [1/x, x]. "
+                                  "Consecutive loops of one revisit, 5 keyframes apart, measure scales from "
+                                  "0.86 to 1.17 (4,500-frame tour): correcting each chases that noise")
     proximity_max_edges: int = Field(3000, ge=1, description="proximity edges inserted per update (bounds "
                                                             "its iSAM2 cost)")
     proximity_max_pairs: int = Field(8, ge=1, description="frame pairs linked per proximity round")

@@ -48,7 +48,6 @@ LOOP_ROT_SIGMA = 0.01  # rad: the loop's pose constraint in the backend after a 
 LOOP_TRANS_SIGMA_FRACTION = 0.02  # of the loop's translation length, at least LOOP_TRANS_SIGMA_MIN
 LOOP_TRANS_SIGMA_MIN = 0.05  # map units
 INCONSISTENT_FACTOR = 3.0  # a kept loop whose error exceeds this times the plausibility bound is removed
-AGREE_SCALE = 1.05  # a classical loop whose Sim(3) scale is within this factor of 1 can agree with the map
 LOOP_RESIDUAL_MAX = 5.0  # whitened pose-graph residual (in edge sigmas) above which loops disagree
 
 
@@ -287,12 +286,12 @@ class LoopCloser:
     def _agrees(self, backend, c: LoopConstraint) -> bool:
         """Whether the map already agrees with the loop to within `loop.correct_min_steps` keyframe steps
         (the median distance between consecutive keyframes from frame i to frame j: scale-free, unlike map
-        units) and `loop.correct_min_deg` degrees. Such a loop needs no pose graph and no re-seed of the
+        units), `loop.correct_min_deg` degrees and a Sim(3) scale within `loop.correct_min_scale`. Such a loop needs no pose graph and no re-seed of the
         whole map: its constraint in iSAM2 (a prior on the new frame where the old one is retired) absorbs
         it. A revisit closes a loop every few keyframes, and after the first correction most agree."""
         if self.cfg.correct_min_steps <= 0:
             return False
-        if c.measures_scale and not (1 / AGREE_SCALE <= c.scale <= AGREE_SCALE):
+        if c.measures_scale and abs(math.log(c.scale)) > math.log(self.cfg.correct_min_scale):
             return False
         poses = backend.poses_wc([f for f in backend.frame_ids() if c.frame_i <= f <= c.frame_j])
         return self._agrees_in(poses, c)

@@ -7,6 +7,8 @@ the real backend's patches would give). Every accepted loop is checked against t
 """
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -236,7 +238,9 @@ def test_a_loop_the_map_agrees_with_needs_no_correction() -> None:
 
     closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
     step = 2 * STEP  # every other keyframe is in the map
-    assert closer._agrees(backend, loop(0.5 * step)) and not closer._agrees(backend, loop(3.0 * step))
+    assert closer._agrees(backend, loop(1.0 * step)) and not closer._agrees(backend, loop(6.0 * step))
+    rescaled = dataclasses.replace(loop(0.0), scale=1.3)  # a scale change beyond loop.correct_min_scale
+    assert not closer._agrees(backend, rescaled)
     off = LoopCloser(LoopConfig(classical=True, correct_min_steps=0.0), INTR, optimize_pose_graph)
     assert not off._agrees(backend, loop(0.0))  # 0: every loop corrects the map
 
