@@ -98,9 +98,10 @@ class BackendConfig(Section):
                               "(fewer, larger retirements cost less in all: the 4,500-frame tour spent 295 s "
                               "retiring every 10, 215 s every 50)")
     retire_by_rebuild: bool = Field(
-        False, description="with active_keyframes: a retirement builds iSAM2 afresh from the factors that stay, "
-                           "at the current estimate, instead of removing the retiring factors in an update "
-                           "(gtsam's removal re-scans the Bayes tree's orphans once per removed clique)")
+        True, description="with active_keyframes: a retirement builds iSAM2 afresh from the factors that stay, "
+                          "at the current estimate, instead of removing the retiring factors in an update "
+                          "(gtsam's removal re-scans the Bayes tree's orphans once per removed clique; "
+                          "4,500-frame tour: 245 -> 170 s in all, longest 9.8 -> 2.8 s)")
     landmark_prior_px: float | None = Field(
         None, gt=0.0, description="strength of each landmark's weak prior, as pixels of one observation "
                                   "(null: 2000, backend/factors.py); 200 keeps iSAM2 solvable after loop "

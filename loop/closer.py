@@ -202,7 +202,8 @@ class LoopCloser:
             self.timings["retrieval"].append(time.perf_counter() - t0)
             if self._since_loop > self.cfg.loop_cooldown and self.corrections_allowed:
                 for cand in cands:  # best first; the first verified and plausible one closes the loop
-                    if self._try_classical(backend, on_correction, cand.match, fid, cand.score):
+                    if self._try_classical(backend, on_correction, cand.match, fid, cand.score) or \
+                            self._since_loop <= self.cfg.loop_cooldown:  # or one conflicted: cooling down
                         break
         # a proximity round every `proximity_every` keyframes, and at once after a correction (the revisit
         # now reprojects with small flow)
@@ -247,7 +248,8 @@ class LoopCloser:
             return True
         ok = self._correct(backend, on_correction, c, score)
         self.timings["correction"].append(time.perf_counter() - t0)
-        if not ok:
+        if not ok:  # it conflicted with the kept loops: the next keyframes' candidates would too, each paying a
+            self._since_loop = 1  # pose graph (tour: 224 such rejections); the cooldown applies
             return False
         self.classical.reset_streak()
         self._since_loop = 0
@@ -309,7 +311,9 @@ class LoopCloser:
 
     def _accept(self, backend, c: LoopConstraint, score: float) -> None:
         """A loop the map agrees with: its robust pose constraint alone; it joins later pose graphs."""
-        c = self._stamped(backend, c)
+        # its scale was not applied (iSAM2's constraint is SE(3)), and agreeing scales are within the Sim(3)
+        # estimate's noise: later pose graphs leave it free, as for PnP edges, so it cannot conflict on scale
+        c = dataclasses.replace(self._stamped(backend, c), measures_scale=False)
         loop = AcceptedLoop(c, score, 0.0, 0.0, corrected=False)
         loop.factor_ids = list(backend.add_pose_constraints([self._loop_factor(c)]))
         self.loops.append(loop)
