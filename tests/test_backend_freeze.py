@@ -20,8 +20,8 @@ def long_sim():
     return simulate_handover(60, 30, 6, pixel_noise=0.3, depth_range=(3.0, 12.0), step=0.4, seed=11)
 
 
-def feed(sim, active: int | None, every: int = EVERY) -> IsamBackend:
-    be = IsamBackend(BackendConfig(), sim.intrinsics)
+def feed(sim, active: int | None, every: int = EVERY, rebuild: bool = True) -> IsamBackend:
+    be = IsamBackend(BackendConfig(retire_by_rebuild=rebuild), sim.intrinsics)
     for k, b in enumerate(sim.batches):
         be.add(b)
         frames = be.frame_ids()
@@ -30,8 +30,9 @@ def feed(sim, active: int | None, every: int = EVERY) -> IsamBackend:
     return be
 
 
-def test_retiring_keeps_every_frame_and_point_and_bounds_the_graph(long_sim):
-    full, small = feed(long_sim, None), feed(long_sim, ACTIVE)
+@pytest.mark.parametrize("rebuild", [True, False], ids=["by-rebuild", "by-removal"])
+def test_retiring_keeps_every_frame_and_point_and_bounds_the_graph(long_sim, rebuild):
+    full, small = feed(long_sim, None), feed(long_sim, ACTIVE, rebuild=rebuild)
     s_full, s_small = full.stats(), small.stats()
     assert s_small["retired_frames"] >= len(long_sim.frame_ids) - ACTIVE - EVERY
     assert s_small["frames"] <= ACTIVE + EVERY  # iSAM2 holds the active region only
