@@ -288,9 +288,10 @@ class LoopCloser:
     def _agrees(self, backend, c: LoopConstraint) -> bool:
         """Whether the map already agrees with the loop to within `loop.correct_min_steps` keyframe steps
         (the median distance between consecutive keyframes from frame i to frame j: scale-free, unlike map
-        units), `loop.correct_min_deg` degrees and a Sim(3) scale within `loop.correct_min_scale`. Such a loop needs no pose graph and no re-seed of the
-        whole map: its constraint in iSAM2 (a prior on the new frame where the old one is retired) absorbs
-        it. A revisit closes a loop every few keyframes, and after the first correction most agree."""
+        units), `loop.correct_min_deg` degrees and a Sim(3) scale within `loop.correct_min_scale`. Such a
+        loop needs no pose graph and no re-seed of the whole map: its constraint in iSAM2 (a prior on the
+        new frame where the old one is retired) absorbs it. A revisit closes a loop every few keyframes,
+        and after the first correction most agree."""
         if self.cfg.correct_min_steps <= 0:
             return False
         if c.measures_scale and abs(math.log(c.scale)) > math.log(self.cfg.correct_min_scale):
