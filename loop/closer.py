@@ -292,8 +292,10 @@ class LoopCloser:
         loop needs no pose graph and no re-seed of the whole map: its constraint in iSAM2 (a prior on the
         new frame where the old one is retired) absorbs it. A revisit closes a loop every few keyframes,
         and after the first correction most agree."""
-        if self.cfg.correct_min_steps <= 0:
-            return False
+        if self.cfg.correct_min_steps <= 0 or not any(l.corrected and not l.removed for l in self.loops):
+            return False  # the map's first loop always corrects it: a drive's drift can be within the bounds
+        if not backend.is_retired(c.frame_i):  # in iSAM2 both ends are refined, and a re-seed also applies
+            return False  # the loop's scale (150-frame drive: 0.79 m against 0.10 m without loops, if not)
         if c.measures_scale and abs(math.log(c.scale)) > math.log(self.cfg.correct_min_scale):
             return False
         poses = backend.poses_wc([f for f in backend.frame_ids() if c.frame_i <= f <= c.frame_j])

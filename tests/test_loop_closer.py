@@ -77,6 +77,7 @@ class FakeBackend:
         self.points: dict[int, np.ndarray] = {}
         self.constraints: list[tuple[int, int]] = []
         self.removed: list[int] = []
+        self.retired: set[int] = set()
         self.reseeds = 0
 
     def add_frame(self, k: int) -> FactorBatch:
@@ -127,6 +128,9 @@ class FakeBackend:
     def add_pose_constraint(self, i, j, T, sigmas, robust=False) -> list[int]:
         self.constraints.append((i, j))
         return [len(self.constraints) - 1]
+
+    def is_retired(self, f: int) -> bool:
+        return f in self.retired
 
     def add_pose_constraints(self, constraints) -> list[int]:
         return [self.add_pose_constraint(*c)[0] for c in constraints]
@@ -238,12 +242,18 @@ def test_a_loop_the_map_agrees_with_needs_no_correction() -> None:
 
     closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
     step = 2 * STEP  # every other keyframe is in the map
+    assert not closer._agrees(backend, loop(0.0))  # the map's first loop always corrects it
+    assert closer._correct(backend, None, loop(0.0), 0.5) and backend.reseeds == 1
+    backend.constraints.clear()
+    assert not closer._agrees(backend, loop(1.0 * step))  # both ends in iSAM2: a re-seed applies its scale
+    backend.retired = {0}
     assert closer._agrees(backend, loop(1.0 * step)) and not closer._agrees(backend, loop(6.0 * step))
     rescaled = dataclasses.replace(loop(0.0), scale=1.3)  # a scale change beyond loop.correct_min_scale
     assert not closer._agrees(backend, rescaled)
     off = LoopCloser(LoopConfig(classical=True, correct_min_steps=0.0), INTR, optimize_pose_graph)
+    off.loops = list(closer.loops)
     assert not off._agrees(backend, loop(0.0))  # 0: every loop corrects the map
 
     closer._accept(backend, loop(0.5 * step), 0.5)
-    assert backend.reseeds == 0 and backend.constraints == [(0, 110)]
-    assert not closer.loops[0].corrected and closer.summary()[0]["corrected"] is False
+    assert backend.reseeds == 1 and backend.constraints == [(0, 110)]
+    assert not closer.loops[1].corrected and closer.summary()[1]["corrected"] is False
