@@ -582,14 +582,14 @@ class IsamBackend:
     def _apply_retire(self, op: _Op, old: list[int], poses: Mapping[int, np.ndarray]) -> None:
         """One iSAM2 update: the anchors in, every factor of the retiring frames and frozen landmarks out."""
         hs = np.asarray([h for h in op.remove if self._h_slot[h] >= 0], dtype=np.int64)
+        if self.cfg.retire_by_rebuild:
+            self._retire_rebuild(op, old, poses, hs)
+            return
         slots = [int(s) for s in self._h_slot[hs]]
         graph = gtsam.NonlinearFactorGraph()
         for f in op.factors:
             graph.push_back(f)
         t0 = time.perf_counter()
-        if self.cfg.retire_by_rebuild:
-            self._retire_rebuild(op, old, poses, hs)
-            return
         params = self._root_params()  # iSAM2 would put the removed factors' variables at the root
         params.removeFactorIndices = slots
         try:
