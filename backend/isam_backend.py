@@ -82,6 +82,7 @@ log = logging.getLogger(__name__)
 FAR_DEPTH_RATIO = 30.0
 MIN_OBSERVATIONS = 2  # distinct target frames (besides the host) a patch needs before it is inserted
 MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the whole batch is set aside
+COMPACT_RATIO = 2.0  # a rebuild compacts iSAM2's factor list once it holds this many slots per live factor
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
 ROOT_FRAMES = 20  # newest frames kept at the Bayes tree's root by retirements and rebuilds (_root_params)
 # Gauss-Newton steps of a re-seed (each one batch elimination). The re-seeded values move every landmark
@@ -152,15 +153,13 @@ def _symbol(key: int) -> tuple[int, int]:
     return s.chr(), s.index()
 
 
-def _subset(values: gtsam.Values, keys: Iterable[int]) -> gtsam.Values:
-    """The entries of `values` for `keys` (poses X, points L)."""
-    out = gtsam.Values()
-    for k in keys:
-        k = int(k)
-        if _symbol(k)[0] == _X_CHR:
-            out.insert(k, values.atPose3(k))
-        else:
-            out.insert(k, values.atPoint3(k))
+def _subset(values: gtsam.Values, keys: set[int]) -> gtsam.Values:
+    """The entries of `values` for `keys` (poses X, points L): a copy with the others erased, as a rebuild's
+    values usually hold the graph's keys and few more (frames and points leaving it)."""
+    out = gtsam.Values(values)
+    for k in out.keys():
+        if int(k) not in keys:
+            out.erase(k)
     return out
 
 
@@ -415,13 +414,7 @@ class IsamBackend:
                 old = est.atPose3(X(f)).matrix()
                 poses[f] = new_poses.get(f, old)
                 values.insert(X(f), F.pose3(poses[f]))
-            for pid, (host, _) in self._landmarks.items():
-                p = est.atPoint3(L(pid))
-                if host in poses:
-                    T_old = est.atPose3(X(host)).matrix()
-                    p_c = (p - T_old[:3, 3]) @ T_old[:3, :3] * float(scales.get(host, 1.0))
-                    p = F.transform(poses[host], p_c)[0]
-                values.insert(L(pid), gtsam.Point3(p))
+            self._insert_moved_landmarks(values, est, poses, scales)
             replace = {h: self._frame_prior_factor(f, kind, poses) for f, (h, kind) in self._frame_prior.items()}
             replace.update(self._landmark_priors_at(values, poses))
             replace.update({h: F.gauge_prior(X(f), poses[f]) for f, h in self._anchors.items() if f in poses})
@@ -450,6 +443,24 @@ class IsamBackend:
                 if self._gauge_frame in poses:
                     self._gauge_pose = poses[self._gauge_frame]
             return list(cop.handles)
+
+    def _insert_moved_landmarks(self, values: gtsam.Values, est: gtsam.Values, poses: Mapping[int, np.ndarray],
+                                scales: Mapping[int, float]) -> None:
+        """Each landmark of `est` into `values`, moved with its host: p_new = T_new (s T_old^-1 p_old), in one
+        array operation (a loop per landmark took 0.5 s of a re-seed at 13,000 landmarks)."""
+        if not self._landmarks:
+            return
+        pids = np.fromiter(self._landmarks, dtype=np.int64, count=len(self._landmarks))
+        hosts = np.fromiter((h for h, _ in self._landmarks.values()), dtype=np.int64, count=pids.size)
+        P = np.array([est.atPoint3(L(int(p))) for p in pids], dtype=np.float64).reshape(-1, 3)
+        moving = np.isin(hosts, np.fromiter(poses, dtype=np.int64, count=len(poses)))
+        for host in np.unique(hosts[moving]).tolist():
+            m = hosts == host
+            T_old, T_new = est.atPose3(X(host)).matrix(), poses[host]
+            p_c = (P[m] - T_old[:3, 3]) @ T_old[:3, :3] * float(scales.get(host, 1.0))
+            P[m] = p_c @ T_new[:3, :3].T + T_new[:3, 3]
+        for pid, p in zip(pids.tolist(), P):
+            values.insert(L(pid), gtsam.Point3(p))
 
     def refine(self, iterations: int = 2) -> None:
         """Gauss-Newton iterations over the whole graph: rebuild iSAM2 linearised at the current estimate.
@@ -1240,15 +1251,11 @@ class IsamBackend:
         dropped = 0
         while True:
             live = np.nonzero(self._h_slot[:n] >= 0)[0]
-            order = live[np.argsort(self._h_slot[live], kind="stable")]
-            graph = gtsam.NonlinearFactorGraph()
-            for h in order.tolist():
-                f = replace.get(h)
-                graph.push_back(f if f is not None else held.at(int(self._h_slot[h])))
+            graph, slot_of = self._rebuild_graph(held, live, replace)
             added = np.array([h for h in (extra or {}) if self._h_live[h]], dtype=np.int64)
+            first_added = graph.size()
             for h in added.tolist():
                 graph.push_back(extra[h])
-            order = np.concatenate([order, added])
             isam = gtsam.ISAM2(self._params())
             t0 = time.perf_counter()
             if not graph.size():
@@ -1267,11 +1274,43 @@ class IsamBackend:
                 self._drop_landmark(int(m.group(2)), live, f"{kind}: {msg[:300]}")
                 dropped += 1
                 continue
-            self._h_slot[order] = list(result.getNewFactorsIndices())
+            index = np.asarray(result.getNewFactorsIndices(), dtype=np.int64)  # one per graph entry, nulls too
+            self._h_slot[live] = index[slot_of]
+            self._h_slot[added] = index[first_added:first_added + added.size]
             self._num_factors += int(added.size)
             break
         self._isam = isam
         self._record(kind, time.perf_counter() - t0, int(graph.size()))
+
+    def _rebuild_graph(self, held: gtsam.NonlinearFactorGraph, live: np.ndarray, replace: Mapping[int, object]
+                       ) -> tuple[gtsam.NonlinearFactorGraph, np.ndarray]:
+        """The factors a rebuild keeps: handles `live`, priors swapped by `replace` (handle -> factor). Returns
+        the graph and, per live handle, its entry in it.
+
+        Usually a copy of iSAM2's own factor list (C++, milliseconds) with the slots that are no longer live
+        emptied: the slots, and so the handle -> slot map, stay as they are, and building the graph costs
+        no Python loop over every factor (230,000 push_backs took 1.1 s of a 4.9 s re-seed on the tour's
+        200-keyframe region). Once the empty slots outnumber the factors it is compacted instead (one push
+        per factor, in slot order) so that the list does not grow with every factor ever removed."""
+        slots = self._h_slot[live]
+        if held.size() <= COMPACT_RATIO * max(int(live.size), 1):
+            graph = gtsam.NonlinearFactorGraph(held)
+            kept = np.zeros(held.size(), dtype=bool)
+            kept[slots] = True
+            for s in np.flatnonzero(~kept).tolist():
+                graph.remove(s)  # removed by this rebuild's caller (or already empty)
+            for h, f in replace.items():
+                if h < self._h_slot.shape[0] and self._h_slot[h] >= 0:
+                    graph.replace(int(self._h_slot[h]), f)
+            return graph, slots
+        order = np.argsort(slots, kind="stable")
+        graph = gtsam.NonlinearFactorGraph()
+        for h in live[order].tolist():
+            f = replace.get(h)
+            graph.push_back(f if f is not None else held.at(int(self._h_slot[h])))
+        slot_of = np.empty(live.size, dtype=np.int64)
+        slot_of[order] = np.arange(live.size)
+        return graph, slot_of
 
     def _root_params(self, keys: set[int] | None = None) -> gtsam.ISAM2UpdateParams:
         """Update parameters that keep the newest ROOT_FRAMES frames at the Bayes tree's root: the next

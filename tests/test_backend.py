@@ -272,7 +272,12 @@ def test_pose_constraint(exact_sim):
 # ---------------------------------------------------------------- reseed after a Sim(3) correction
 
 
-def test_reseed_moves_everything_and_keeps_factors(exact_sim):
+@pytest.mark.parametrize("compact", [False, True], ids=["slots-kept", "compacted"])
+def test_reseed_moves_everything_and_keeps_factors(exact_sim, compact, monkeypatch):
+    # a rebuild copies iSAM2's factor list (slots kept) or compacts it: either way the handles stay valid
+    import dinovo_slam.backend.isam_backend as isam_backend
+
+    monkeypatch.setattr(isam_backend, "COMPACT_RATIO", 0.0 if compact else 2.0)
     be, idx = make(exact_sim)
     be.refine(5)  # converged, so any later motion would come from the reseed itself
     est, n0 = be.estimate(), be.stats()["factors"]

@@ -30,8 +30,12 @@ def feed(sim, active: int | None, every: int = EVERY, rebuild: bool = True) -> I
     return be
 
 
-@pytest.mark.parametrize("rebuild", [True, False], ids=["by-rebuild", "by-removal"])
-def test_retiring_keeps_every_frame_and_point_and_bounds_the_graph(long_sim, rebuild):
+@pytest.mark.parametrize("rebuild,compact", [(True, False), (True, True), (False, False)],
+                         ids=["by-rebuild", "by-rebuild-compacted", "by-removal"])
+def test_retiring_keeps_every_frame_and_point_and_bounds_the_graph(long_sim, rebuild, compact, monkeypatch):
+    import dinovo_slam.backend.isam_backend as isam_backend
+
+    monkeypatch.setattr(isam_backend, "COMPACT_RATIO", 0.0 if compact else 2.0)
     full, small = feed(long_sim, None), feed(long_sim, ACTIVE, rebuild=rebuild)
     s_full, s_small = full.stats(), small.stats()
     assert s_small["retired_frames"] >= len(long_sim.frame_ids) - ACTIVE - EVERY
