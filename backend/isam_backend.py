@@ -591,11 +591,21 @@ class IsamBackend:
             return int(frame_id) in self._retired
 
     def _apply_retire(self, op: _Op, old: list[int], poses: Mapping[int, np.ndarray]) -> None:
-        """One iSAM2 update: the anchors in, every factor of the retiring frames and frozen landmarks out."""
+        """The anchors in, every factor of the retiring frames and frozen landmarks out: by a rebuild
+        (`backend.retire_by_rebuild`), else in one iSAM2 update (a rebuild if that update fails)."""
         hs = np.asarray([h for h in op.remove if self._h_slot[h] >= 0], dtype=np.int64)
         if self.cfg.retire_by_rebuild:
-            self._retire_rebuild(op, old, poses, hs)
-            return
+            # iSAM2 afresh from the factors that stay, at the current estimate: one batch elimination of
+            # the active region, whatever was removed
+            self._rebuild_without(op, hs, self._isam.calculateEstimate(), kind="retire")
+        else:
+            self._retire_by_removal(op, hs)
+        for f in old:
+            self._retired[f] = poses[f]
+            if f in self._frames:  # pragma: no cover - every factor of a retired frame was removed
+                log.warning("retire: frame %d still has factors in iSAM2", f)
+
+    def _retire_by_removal(self, op: _Op, hs: np.ndarray) -> None:
         slots = [int(s) for s in self._h_slot[hs]]
         graph = gtsam.NonlinearFactorGraph()
         for f in op.factors:
@@ -607,38 +617,24 @@ class IsamBackend:
             result = self._isam.update(graph, gtsam.Values(), params)
         except Exception as exc:  # gtsam raises RuntimeError subclasses: rebuild without the removed factors
             log.warning("%s: iSAM2 update failed (%s); rebuilding", op.label, " ".join(str(exc).split())[:200])
-            before = {X(f) for f in self._frames} | {L(p) for p in self._landmarks}
-            self._h_slot[hs] = -1
-            self._num_factors -= int(hs.size)
-            self._rebuild(self._isam.getLinearizationPoint(), {}, kind="recovery",
-                          extra=dict(zip(op.handles, op.factors)))
-            present = self._isam.getLinearizationPoint()
-            unused = [k for k in before if not present.exists(k)]
-        else:
-            self._h_slot[hs] = -1
-            if op.handles:
-                self._h_slot[np.asarray(op.handles, dtype=np.int64)] = list(result.getNewFactorsIndices())
-            self._num_factors += len(op.handles) - int(hs.size)
-            unused = list(result.getUnusedKeys())
-        self._drop_variables(unused)
-        for f in old:
-            self._retired[f] = poses[f]
-            if f in self._frames:  # pragma: no cover - every factor of a retired frame was removed
-                log.warning("retire: frame %d still has factors in iSAM2", f)
+            self._rebuild_without(op, hs, self._isam.getLinearizationPoint(), kind="recovery")
+            return
+        self._h_slot[hs] = -1
+        if op.handles:
+            self._h_slot[np.asarray(op.handles, dtype=np.int64)] = list(result.getNewFactorsIndices())
+        self._num_factors += len(op.handles) - int(hs.size)
+        self._drop_variables(list(result.getUnusedKeys()))
         self._record(op.record, time.perf_counter() - t0, len(op.handles))
 
-    def _retire_rebuild(self, op: _Op, old: list[int], poses: Mapping[int, np.ndarray], hs: np.ndarray) -> None:
-        """`_apply_retire` by a rebuild: iSAM2 afresh from the factors that stay (and the anchors), linearised
-        at the current estimate. One batch elimination of the active region, whatever was removed."""
+    def _rebuild_without(self, op: _Op, hs: np.ndarray, values: gtsam.Values, kind: str) -> None:
+        """A rebuild with the factors `hs` out and `op`'s planned factors in; the variables it leaves without
+        a factor leave the graph."""
         before = {X(f) for f in self._frames} | {L(p) for p in self._landmarks}
-        values = self._isam.calculateEstimate()
         self._h_slot[hs] = -1
         self._num_factors -= int(hs.size)
-        self._rebuild(values, {}, kind="retire", extra=dict(zip(op.handles, op.factors)))
+        self._rebuild(values, {}, kind=kind, extra=dict(zip(op.handles, op.factors)))
         present = self._isam.getLinearizationPoint()
         self._drop_variables([k for k in before if not present.exists(k)])
-        for f in old:
-            self._retired[f] = poses[f]
 
     def _drop_variables(self, keys: Iterable[int]) -> None:
         """iSAM2 side: these variables left the graph (their last factor was removed)."""

@@ -4,6 +4,7 @@ from which `dinovo export` builds point clouds and COLMAP models.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,33 +73,58 @@ class MapData:
 
 
 class ObservationLog:
-    """Collects, batch by batch, which patch was observed where (the backend keeps no such list).
+    """The run's one store of which patch was observed where (the backend keeps no such list): the loop
+    detectors read a frame's observations and a keyframe's own patches from it, and map.npz is built from it.
 
-    Edges below `min_weight` are left out, as the backend leaves them out of its graph. Stored compactly
-    (int32 / float32): a full KITTI sequence has millions of edges.
+    Filled batch by batch by the map service. Edges below `min_weight` are left out, as the backend leaves
+    them out of its graph; each new patch counts as observed at its host pixel. Per frame, a list of
+    (patch ids, pixels) chunks, int64 / float32 (a full KITTI sequence has millions of edges).
     """
 
     def __init__(self, min_weight: float = 0.0) -> None:
         self.min_weight = float(min_weight)
-        self._point: list[np.ndarray] = []
-        self._frame: list[np.ndarray] = []
-        self._xy: list[np.ndarray] = []
+        self._by_frame: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._hosted: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # host frame -> its patches, host pixels
 
     def add(self, batch: FactorBatch) -> None:
-        keep = batch.weight.min(axis=1) >= self.min_weight if batch.num_edges else np.zeros(0, bool)
-        self._append(batch.patch_ids[keep], batch.target_frame[keep], batch.target_xy[keep])
-        self._append(batch.new_patch_ids, batch.new_patch_host, batch.new_patch_xy)  # host observations
+        if batch.num_edges:
+            keep = batch.weight.min(axis=1) >= self.min_weight
+            for f in np.unique(batch.target_frame[keep]).tolist():
+                m = keep & (batch.target_frame == f)
+                self._append(int(f), batch.patch_ids[m], batch.target_xy[m])
+        for h in np.unique(batch.new_patch_host).tolist():
+            m = batch.new_patch_host == h
+            self._append(int(h), batch.new_patch_ids[m], batch.new_patch_xy[m])
+            # at full precision: proximity measures flow from these pixels
+            self._hosted[int(h)] = (np.asarray(batch.new_patch_ids[m], np.int64), np.asarray(batch.new_patch_xy[m]))
 
-    def _append(self, point: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> None:
+    def _append(self, frame: int, point: np.ndarray, xy: np.ndarray) -> None:
         if point.size:
-            self._point.append(np.asarray(point, np.int64))
-            self._frame.append(np.asarray(frame, np.int64))
-            self._xy.append(np.asarray(xy, np.float32).reshape(-1, 2))
+            self._by_frame.setdefault(frame, []).append((np.asarray(point, np.int64),
+                                                         np.asarray(xy, np.float32).reshape(-1, 2)))
+
+    def in_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """The patches observed in `frame` and where (ids (M,), pixels (M, 2)); empty if none."""
+        chunks = self._by_frame.get(int(frame))
+        if not chunks:
+            return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        return np.concatenate([c[0] for c in chunks]), np.concatenate([c[1] for c in chunks])
+
+    def hosted_by(self, frame: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The patches keyframe `frame` introduced (ids, host pixels), once its batch has been added."""
+        return self._hosted.get(int(frame))
+
+    def host_frames(self, start: int = 0) -> list[int]:
+        """The keyframes whose own patches have been added, in the order they were, from the `start`-th on."""
+        return list(itertools.islice(self._hosted, start, None))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if not self._point:
+        """Every observation as (point, frame, pixel) arrays, one per (point, frame)."""
+        if not self._by_frame:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
-        point, frame, xy = np.concatenate(self._point), np.concatenate(self._frame), np.concatenate(self._xy)
+        point = np.concatenate([c[0] for cs in self._by_frame.values() for c in cs])
+        frame = np.concatenate([np.full(c[0].size, f, np.int64) for f, cs in self._by_frame.items() for c in cs])
+        xy = np.concatenate([c[1] for cs in self._by_frame.values() for c in cs])
         # one observation per (point, frame): a host edge and the host observation coincide
         _, first = np.unique(np.stack([point, frame], axis=1), axis=0, return_index=True)
         first = np.sort(first)
@@ -116,13 +142,14 @@ def merge_estimates(estimates: list[Estimate]) -> Estimate:
 
 
 def build_map(est: Estimate, intrinsics: Intrinsics, image_size: tuple[int, int],
-              observations: ObservationLog) -> MapData:
+              observations: ObservationLog | tuple[np.ndarray, np.ndarray, np.ndarray]) -> MapData:
     """The map of a backend estimate; observations of points or frames it does not hold are dropped."""
     frame_ids = np.array(sorted(est.poses_wc), dtype=np.int64)
     poses = np.stack([est.poses_wc[int(f)] for f in frame_ids]) if frame_ids.size else np.zeros((0, 4, 4))
     finite = np.isfinite(est.points_w).all(axis=1)
     point_ids = np.asarray(est.point_ids, np.int64)[finite]
-    obs_point, obs_frame, obs_xy = observations.arrays()
+    obs_point, obs_frame, obs_xy = observations.arrays() if isinstance(observations, ObservationLog) \
+        else observations
     keep = np.isin(obs_point, point_ids) & np.isin(obs_frame, frame_ids)
     return MapData(frame_ids, poses, intrinsics.as_array(), np.asarray(image_size, np.int64), point_ids,
                    np.asarray(est.points_w, np.float64)[finite], np.asarray(est.point_rgb, np.uint8)[finite],

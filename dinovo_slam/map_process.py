@@ -34,10 +34,12 @@ import numpy as np
 from .config import Config
 from .errors import DinovoError
 from .mapping import Correction, MapService
+from .threads import limit_threads
 from .types import Estimate, FactorBatch, FlowEstimator, Intrinsics
 
 log = logging.getLogger("dinovo_slam.map_process")
 
+WORKER_THREADS = 1
 POLL_S = 0.5  # how often a waiting side checks that the other one is still alive
 STOP_TIMEOUT_S = 120.0  # for the worker to finish queued work and exit before it is killed
 # imported once by the fork server, so that each run's worker starts in milliseconds
@@ -84,6 +86,9 @@ def _serve(inbox, outbox, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimat
            parent: int, log_level: int) -> None:
     """The worker's main loop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the pipeline decides
+    # one core is the worker's (the frontend has the others: pipeline.frontend_threads); numpy's BLAS would
+    # otherwise start a thread per core (on the tour, half a core of sgemm beside the frontend)
+    limit_threads(WORKER_THREADS)
     root = logging.getLogger()
     root.handlers[:] = [_OutboxHandler(outbox)]
     root.setLevel(log_level)
@@ -93,6 +98,7 @@ def _serve(inbox, outbox, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimat
     except BaseException as exc:  # noqa: BLE001 - reported to the pipeline, which raises it
         outbox.put(("fatal", _sendable(exc)))
         return
+    limit_threads(WORKER_THREADS)  # again: the BLAS libraries the loop module's imports loaded (scipy's)
     outbox.put(("ready", service.loop_enabled))
     failed: BaseException | None = None
     while True:
@@ -303,6 +309,9 @@ class MapProcess:
 
     def loop_stats(self) -> dict[str, Any]:
         return self._call("loop_stats")
+
+    def observation_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._call("observation_arrays")
 
     def timeline_rows(self) -> list[dict[str, Any]]:
         return self._call("timeline_rows")

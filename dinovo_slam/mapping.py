@@ -7,6 +7,11 @@
   default): the frontend never waits for it unless the worker falls more than `backend.process_lag_frames`
   frames behind.
 
+The service is the only writer of the graph: the loop module reads the map through `MapReader` (a read-only
+`MapView`, loop/interfaces.py) and asks the service for every write (`MapWriter`: observations, pose
+constraints, factor removal, a correction). The run's one observation store (`map_io.ObservationLog`) lives
+here too: the loop detectors read it, and map.npz is built from it (`observations`).
+
 A correction travels back as each backend frame's pose before and after it, so it can be applied to a frontend window that has moved on since it was computed, and
 batches the frontend made before it learned of a correction are moved the same way before they enter the
 corrected map.
@@ -27,6 +32,7 @@ import numpy as np
 
 from .config import Config
 from .errors import EstimateError
+from .map_io import ObservationLog
 from .types import Estimate, FactorBatch, FlowEstimator, Intrinsics
 
 log = logging.getLogger("dinovo_slam.mapping")
@@ -100,14 +106,67 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+class MapReader:
+    """The map as loop detection reads it (loop/interfaces.py `MapView`): the current segment's backend, read
+    only, and the observation store."""
+
+    def __init__(self, service: "MapService") -> None:
+        self._service = service
+
+    @property
+    def _backend(self):
+        return self._service.backend
+
+    def has_frame(self, frame_id: int) -> bool:
+        return self._backend.has_frame(frame_id)
+
+    def frame_ids(self) -> list[int]:
+        return self._backend.frame_ids()
+
+    def pose_wc(self, frame_id: int) -> np.ndarray:
+        return self._backend.pose_wc(frame_id)
+
+    def poses_wc(self, frame_ids) -> dict[int, np.ndarray]:
+        return self._backend.poses_wc(frame_ids)
+
+    def points_w(self, patch_ids) -> np.ndarray:
+        return self._backend.points_w(patch_ids)
+
+    def is_frozen(self, patch_ids) -> np.ndarray:
+        return self._backend.is_frozen(patch_ids)
+
+    def is_retired(self, frame_id: int) -> bool:
+        return self._backend.is_retired(frame_id)
+
+    def frame_scales(self, frame_ids) -> dict[int, float]:
+        return self._backend.frame_scales(frame_ids)
+
+    def pose_graph_edges(self) -> dict[tuple[int, int], np.ndarray]:
+        return self._backend.pose_graph_edges()
+
+    def observed_in(self, frame_id: int) -> tuple[np.ndarray, np.ndarray]:
+        return self._service.observations.in_frame(frame_id)
+
+    def hosted_by(self, frame_id: int) -> tuple[np.ndarray, np.ndarray] | None:
+        return self._service.observations.hosted_by(frame_id)
+
+    def host_frames(self, start: int = 0) -> list[int]:
+        return self._service.observations.host_frames(start)
+
+
 class MapService:
-    """The backend (one per map segment: tracking loss starts a new one) and the loop module."""
+    """The backend (one per map segment: tracking loss starts a new one), the loop module and the run's
+    observation store. Implements the loop module's `MapWriter`: nothing else writes the graph."""
 
     def __init__(self, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimator | None = None) -> None:
         self.cfg = cfg
         self.intrinsics = intrinsics
         self.backend = self._build_backend()
         self.loop = self._build_loop(flow)
+        self.observations = ObservationLog(cfg.backend.min_weight)
+        # the loop detectors read it, and map.npz is built from it
+        self._keep_observations = self.loop.enabled or cfg.output.save_map
+        self.view = MapReader(self)
         self.corrections: list[Correction] = []
         self.segment_poses: dict[int, np.ndarray] = {}  # final poses of segments before a tracking loss
         self.segment_maps: list[Estimate] = []
@@ -165,13 +224,14 @@ class MapService:
         t_add = time.perf_counter()
         self._retire_old_keyframes()
         t_retire = time.perf_counter()
-        self.loop.observe_batch(batch)
+        if self._keep_observations:
+            self.observations.add(batch)
         self._before = self._after = None
         self._loops_in_batch = 0
         # a classical loop is only closed on a map the frontend has caught up with: corrections computed
         # while earlier ones are still on their way to the frontend would stack on stale data
         self.loop.corrections_allowed = applied >= len(self.corrections)
-        self.loop.after_update(self.backend, self._on_correction)
+        self.loop.after_update(self.view, self)
         self._record_timeline(seq, batch, frame, t0, t_add, t_retire, n_records, loop_marks)
         if self._before is None or self._after is None:
             return None
@@ -210,11 +270,27 @@ class MapService:
         if len(frames) > b.active_keyframes:  # its time is in the timeline (retire_s)
             self.backend.retire_before(frames[-b.active_keyframes])
 
-    def _on_correction(self, before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> None:
+    # --- the loop module's writes (loop/interfaces.py MapWriter) ----------------------------------------
+    def add_observations(self, batch: FactorBatch) -> list[int]:
+        return list(self.backend.add(batch))
+
+    def add_pose_constraints(self, constraints) -> list[int]:
+        return list(self.backend.add_pose_constraints(constraints))
+
+    def remove_factors(self, indices) -> None:
+        self.backend.remove_factors(indices)
+
+    def correct(self, poses_wc: Mapping[int, np.ndarray], scales: Mapping[int, float], constraints) -> list[int]:
+        """A Sim(3) correction of the whole map (IsamBackend.reseed) with the constraints that caused it; the
+        backend's poses before and after it go to the frontend with this batch's acknowledgement."""
+        frames = self.backend.frame_ids()
+        before = self.backend.poses_wc(frames)
+        ids = list(self.backend.reseed(poses_wc, scales, constraints))
         if self._before is None:  # several corrections after one batch: from before the first to after the last
             self._before = before
-        self._after = after
+        self._after = self.backend.poses_wc(frames)
         self._loops_in_batch += 1
+        return ids
 
     def _check_finite(self, batch: FactorBatch, frame: int | None) -> None:
         """The backend's poses of the frames a batch touched must stay finite (checked after each add)."""
@@ -237,6 +313,7 @@ class MapService:
                  len(self.segment_maps), len(est.poses_wc), est.points_w.shape[0])
         self.backend.close()
         self.backend = self._build_backend()
+        self.loop.new_map()
 
     def finish(self) -> float:
         """After the last batch, before the outputs: `backend.final_refine` Gauss-Newton iterations over the
@@ -274,6 +351,10 @@ class MapService:
     def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]:
         return self.loop.summary(metres_per_unit)
 
+    def observation_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every observation of the run (point, frame, pixel): what map.npz is built from."""
+        return self.observations.arrays()
+
     def loop_stats(self) -> dict[str, Any]:
         return self.loop.stats()
 
@@ -307,6 +388,7 @@ class MapHandle(Protocol):
     def keyframe_poses(self) -> dict[int, np.ndarray] | None: ...
     def backend_stats(self) -> dict[str, Any] | None: ...
     def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]: ...
+    def observation_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
     def loop_stats(self) -> dict[str, Any]: ...
     def timeline_rows(self) -> list[dict[str, Any]]: ...
     def worker_peak_rss_mb(self) -> float | None: ...
@@ -370,6 +452,9 @@ class InlineMap:
 
     def loop_summary(self, metres_per_unit: float | None) -> list[dict[str, Any]]:
         return self.service.loop_summary(metres_per_unit)
+
+    def observation_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.service.observation_arrays()
 
     def loop_stats(self) -> dict[str, Any]:
         return self.service.loop_stats()

@@ -25,6 +25,7 @@ from .mapping import MapHandle, current_rss_mb, peak_rss_mb
 from .data import open_sequence
 from .progress import track
 from .run_folder import attach_log_file, create_run_folder, write_csv, write_json
+from .threads import limit_threads
 from .trajectory import Trajectory, write_kitti, write_tum
 from .types import FactorBatch, Frame, FrontendStatus
 
@@ -46,15 +47,12 @@ def resolve_device(name: str) -> str:
 
 
 def seed_everything(seed: int, threads: int) -> None:
-    import cv2
     import torch
 
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-    if threads > 0:
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(threads)
+    limit_threads(threads)  # torch, OpenCV and numpy's BLAS
 
 
 def frontend_threads(cfg: Config) -> int:
@@ -94,6 +92,7 @@ class Pipeline:
         self.frontend = self._build_frontend()
         self.viewer = self._build_viewer()
         self.map = self._open_map()
+        limit_threads(frontend_threads(cfg))  # again: libraries the frontend and the map loaded since
         self.run_dir = create_run_folder(self.out or cfg.output.dir or Path("runs") / self.sequence.name)
         self._log_handler = attach_log_file(self.run_dir)
         logging.getLogger("evo").setLevel(logging.WARNING)
@@ -189,7 +188,6 @@ class Pipeline:
         if not self.cfg.backend.enabled or batch.num_edges == 0:
             return
         self.map.submit(batch, self.current_frame, self.count)
-        self._record_map(batch)
 
     def _finish_map(self) -> None:
         if self.cfg.backend.enabled and self.cfg.backend.final_refine > 0:
@@ -305,7 +303,7 @@ class Pipeline:
         write_ply(self.run_dir / "map.ply", est.points_w, est.point_rgb)
         if self.image_size is not None:  # map.npz: what `dinovo export` builds its files from
             save_map(self.run_dir / MAP_FILE, build_map(est, self.sequence.intrinsics, self.image_size,
-                                                        self.observations))
+                                                        self.map.observation_arrays()))
 
     def _map_accuracy(self, metrics: dict[str, Any]) -> None:
         """On a synthetic world, the map against its exact geometry (dinovo_slam/map_accuracy.py); a step
@@ -362,16 +360,9 @@ class Pipeline:
 
     # --- map record, finiteness guards, live view, tracking loss (tools around the core) -------------
     def _start_map_record(self) -> None:
-        from .map_io import ObservationLog
-
-        self.observations = ObservationLog(self.cfg.backend.min_weight)
         self._reinitialisations = 0
         self.image_size: tuple[int, int] | None = None
         self.current_frame: int | None = None
-
-    def _record_map(self, batch: FactorBatch) -> None:
-        if self.cfg.output.save_map:
-            self.observations.add(batch)
 
     def _build_viewer(self):
         from .viewer import build_viewer

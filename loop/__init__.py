@@ -11,7 +11,7 @@ from dinovo_slam.types import FlowEstimator, Intrinsics
 def build_loop_closer(cfg: LoopConfig, intrinsics: Intrinsics, seed: int = 0,
                       solve_pose_graph: Callable | None = None, flow: FlowEstimator | None = None,
                       min_weight: float = 0.05):
-    """The pipeline's loop module: a LoopCloser (a do-nothing one when both detectors are off).
+    """The pipeline's loop module: a LoopCloser over the configured detectors (none: it does nothing).
 
     `solve_pose_graph` (poses_wc, loop constraints) -> result with `poses_wc`, `scales`: the backend's Sim(3)
     pose graph (`dinovo_slam.backend.pose_graph.optimize_pose_graph`), handed in by the pipeline because
@@ -20,15 +20,21 @@ def build_loop_closer(cfg: LoopConfig, intrinsics: Intrinsics, seed: int = 0,
     weaker observations are not in its map, so they give the detectors no depth and make no edge.
     """
     from .closer import LoopCloser
+    from .interfaces import LoopDetector
 
     if cfg.classical and solve_pose_graph is None:
         raise ValueError("classical loop closure needs a pose-graph solver")
-    proximity = None
+    detectors: list[LoopDetector] = []
+    if cfg.classical:  # first: a loop it closes at a keyframe triggers a proximity round there
+        from .classical import ClassicalDetector
+        from .vocabulary import Vocabulary
+
+        detectors.append(ClassicalDetector(cfg, intrinsics, Vocabulary.load(cfg.vocabulary), seed))
     if cfg.proximity and flow is None:
         logging.getLogger("dinovo_slam.loop").warning("the frontend offers no flow estimator: proximity loop "
                                                       "closure is off")
     elif cfg.proximity:
         from .proximity import ProximityDetector
 
-        proximity = ProximityDetector(cfg, intrinsics, flow, min_weight)
-    return LoopCloser(cfg, intrinsics, solve_pose_graph, seed, proximity, min_weight)
+        detectors.append(ProximityDetector(cfg, intrinsics, flow, min_weight))
+    return LoopCloser(cfg, solve_pose_graph, detectors)

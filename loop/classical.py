@@ -10,7 +10,9 @@ a Sim(3) with RANSAC + Umeyama.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -20,6 +22,7 @@ from scipy.spatial import cKDTree
 from dinovo_slam.config import LoopConfig
 from dinovo_slam.types import Intrinsics, LoopConstraint
 
+from .interfaces import DetectionContext, LoopProposal, MapView, Proposal, Rejection
 from .sim3 import ransac_umeyama
 from .vocabulary import OrbFeatures, Vocabulary, orb_features
 
@@ -51,8 +54,27 @@ class Verification:
     reason: str = ""
 
 
+def observed_depths(view: MapView, fid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels in frame `fid` where map points were observed, and those points' depths in `fid`."""
+    if not view.has_frame(fid):
+        return np.zeros((0, 2)), np.zeros((0,))
+    pids, xy = view.observed_in(fid)
+    if not pids.size:
+        return np.zeros((0, 2)), np.zeros((0,))
+    T = view.pose_wc(fid)
+    P = view.points_w(pids)  # NaN where pending or left out by the backend
+    P = (P - T[:3, 3]) @ T[:3, :3]
+    keep = np.isfinite(P).all(axis=1) & (P[:, 2] > 0)
+    return np.asarray(xy, np.float64)[keep], P[keep, 2]
+
+
 class ClassicalDetector:
+    """A `LoopDetector` (loop/interfaces.py): per keyframe, verified Sim(3) loops as `LoopProposal`s."""
+
+    name = "classical"
+
     def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, vocab: Vocabulary, seed: int = 0) -> None:
+        self.timings: dict[str, list[float]] = defaultdict(list)
         self.cfg = cfg
         self.K = intrinsics.matrix()
         self.Kinv = np.linalg.inv(self.K)
@@ -124,6 +146,40 @@ class ClassicalDetector:
             return []
         return [c for c in found
                 if all(any(abs(c.match - p.match) <= CONSISTENCY_FRAMES for p in prev) for prev in self._streak[:-1])]
+
+    # --- the LoopDetector protocol ----------------------------------------------------------------------
+    def propose(self, view: MapView, keyframe: int, ctx: DetectionContext) -> Iterable[Proposal]:
+        """Retrieval for every keyframe (temporal consistency needs each query); the candidates are verified
+        lazily, best first, and only when loops are allowed: the closer stops at the first it accepts."""
+        if keyframe not in self.bows:
+            return ()
+        t0 = time.perf_counter()
+        cands = self.query(keyframe)
+        self.timings["retrieval"].append(time.perf_counter() - t0)
+        if not cands or not ctx.loops_allowed:
+            return ()
+        return self._verified(view, keyframe, cands)
+
+    def _verified(self, view: MapView, new: int, cands: list[Candidate]) -> Iterator[Proposal]:
+        for cand in cands:
+            t0 = time.perf_counter()
+            v = self.verify(cand.match, new, lambda f: observed_depths(view, f))
+            self.timings["verification"].append(time.perf_counter() - t0)
+            if v.constraint is None:
+                log.debug("loop %d-%d rejected: %s", cand.match, new, v.reason)
+                yield Rejection(dict(frame_i=cand.match, frame_j=new, reason=v.reason, matches=v.matches,
+                                     epipolar_inliers=v.epipolar_inliers, with_depth=v.with_depth))
+                continue
+            yield LoopProposal(v.constraint, cand.score)
+
+    def accepted(self, proposal: Proposal, factor_ids: list[int]) -> None:
+        self.reset_streak()  # a loop was closed here: the next one needs a streak of its own
+
+    def clear(self) -> None:
+        self.clear_database()
+
+    def summary(self) -> list[dict]:
+        return []  # its loops are the closer's (AcceptedLoop)
 
     def clear_database(self) -> None:
         self._db_ids, self._db, self._streak = [], np.zeros((0, self.vocab.size)), []

@@ -11,6 +11,9 @@ at most `proximity_max_pairs` pairs.
 from __future__ import annotations
 
 import logging
+import time
+from collections import defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +21,9 @@ import numpy as np
 from dinovo_slam.config import LoopConfig
 from dinovo_slam.types import FactorBatch, FlowEstimator, Intrinsics, LoopConstraint
 
-from .relative_pose import RelativePose, relative_pose
+from .interfaces import (ConstraintProposal, DetectionContext, MapView, ObservationProposal, Proposal,
+                         RetiredLinkProposal)
+from .relative_pose import relative_pose
 
 log = logging.getLogger("dinovo_slam.loop")
 
@@ -43,6 +48,11 @@ class ProximityEdge:
 
 
 class ProximityDetector:
+    """A `LoopDetector` (loop/interfaces.py): every `proximity_every` keyframes, and at once after a
+    correction, edges or pose constraints between recent keyframes and old ones nearby."""
+
+    name = "proximity"
+
     def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, flow: FlowEstimator | None = None,
                  min_weight: float = 0.05) -> None:
         self.cfg = cfg
@@ -53,9 +63,8 @@ class ProximityDetector:
         self.links: list[ProximityEdge] = []
         self._linked: set[tuple[int, int]] = set()
         self.rounds = 0
-        # pairs whose old frame is retired (backend.active_keyframes): proposals for the loop closer, which
-        # decides between a prior on the new frame and a pose-graph correction (take_proposals)
-        self._proposals: list[tuple[LoopConstraint, RelativePose, float]] = []
+        self._since_round = 0
+        self.timings: dict[str, list[float]] = defaultdict(list)
 
     def observe(self, fid: int, gray: np.ndarray) -> None:
         self.images[fid] = gray
@@ -68,17 +77,36 @@ class ProximityDetector:
 
     def clear(self) -> None:
         self._linked.clear()
-        self._proposals.clear()
 
-    def take_proposals(self) -> list[tuple[LoopConstraint, RelativePose, float]]:
-        """The last round's pairs to retired frames: (constraint, its PnP pose, mean flow px); the caller
-        inserts them (`record_link` then)."""
-        out, self._proposals = self._proposals, []
+    def propose(self, view: MapView, keyframe: int, ctx: DetectionContext) -> Iterable[Proposal]:
+        self._since_round += 1
+        periodic = self._since_round >= self.cfg.proximity_every
+        if periodic:
+            self._since_round = 0
+        if not (periodic or ctx.corrected):  # after a correction the revisit reprojects with small flow
+            return []
+        t0 = time.perf_counter()
+        out = self.run(view, ctx.processed)
+        self.timings["proximity_round"].append(time.perf_counter() - t0)  # the insertion is the closer's
         return out
 
-    def record_link(self, c: LoopConstraint, flow_px: float, factor_ids: list[int]) -> None:
-        self._linked.add((c.frame_i, c.frame_j))
-        self.links.append(ProximityEdge(c.frame_i, c.frame_j, c.inliers, flow_px, list(factor_ids)))
+    def accepted(self, proposal: Proposal, factor_ids: list[int]) -> None:
+        """What the map service inserted of a round's proposals: the links, with their factors."""
+        if isinstance(proposal, RetiredLinkProposal):
+            c = proposal.constraint
+            self.links.append(ProximityEdge(c.frame_i, c.frame_j, c.inliers, proposal.flow_px, list(factor_ids)))
+        elif isinstance(proposal, ConstraintProposal):
+            for (i, j, n, flow), fid in zip(proposal.pairs, factor_ids):
+                self.links.append(ProximityEdge(i, j, n, flow, [fid]))
+            if proposal.note:
+                log.info("proximity: %d pose constraints (%s)", len(proposal.pairs), proposal.note)
+        elif isinstance(proposal, ObservationProposal):
+            for i, j, n, flow in proposal.pairs:
+                self.links.append(ProximityEdge(i, j, n, flow, []))
+            if proposal.pairs:
+                self.links[-1].factor_ids = list(factor_ids)  # the round's factors (removable together)
+            log.info("proximity: %d edges over %d pairs (%s)", proposal.batch.num_edges, len(proposal.pairs),
+                     ", ".join(f"{i}-{j}" for i, j, _, _ in proposal.pairs))
 
     def _project(self, T_wc: np.ndarray, P_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         P = (P_w - T_wc[:3, 3]) @ T_wc[:3, :3]
@@ -92,13 +120,13 @@ class ProximityDetector:
         return (z > 0) & np.isfinite(uv).all(1) & (uv[:, 0] >= BORDER_PX) & (uv[:, 0] < w - BORDER_PX) & \
             (uv[:, 1] >= BORDER_PX) & (uv[:, 1] < h - BORDER_PX)
 
-    def _old_points(self, backend, old: list[int], hosted: dict[int, tuple[np.ndarray, np.ndarray]]
+    def _old_points(self, view: MapView, old: list[int], hosted: dict[int, tuple[np.ndarray, np.ndarray]]
                     ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per old keyframe: its patches with a map point (ids, host pixels, world points), from one read."""
         ids = [hosted[i][0] for i in old]
         if not ids:
             return {}
-        P_all = backend.points_w(np.concatenate(ids))
+        P_all = view.points_w(np.concatenate(ids))
         pts: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         start = 0
         for i, pids in zip(old, ids):
@@ -144,28 +172,30 @@ class ProximityDetector:
                     scored.append((flow, cand[k], j))
         return scored
 
-    def run(self, backend, processed: list[int], hosted: dict[int, tuple[np.ndarray, np.ndarray]]) -> int:
-        """One proximity round over the last `proximity_every` processed keyframes. Returns edges added."""
+    def run(self, view: MapView, processed: list[int]) -> list[Proposal]:
+        """One proximity round over the last `proximity_every` processed keyframes: its proposals, nothing
+        written (the loop closer has them inserted, then reports back through `accepted`)."""
         if self.flow is None or len(processed) < 2:
-            return 0
+            return []
         self.rounds += 1
         cfg = self.cfg
-        recent = [f for f in processed[-cfg.proximity_every:] if f in self.images and backend.has_frame(f)]
+        recent = [f for f in processed[-cfg.proximity_every:] if f in self.images and view.has_frame(f)]
         if not recent:
-            return 0
+            return []
         newest = recent[-1]
         for f in [f for f in self.images if f < newest - cfg.proximity_lookback]:  # bounded memory
             del self.images[f]
-        old = [f for f in processed if newest - cfg.proximity_lookback <= f <= newest - cfg.min_separation
-               and f in hosted and f in self.images and backend.has_frame(f)]
+        hosted = {f: h for f in processed if newest - cfg.proximity_lookback <= f <= newest - cfg.min_separation
+                  and (h := view.hosted_by(f)) is not None}
+        old = [f for f in processed if f in hosted and f in self.images and view.has_frame(f)]
         if not old:
-            return 0
+            return []
         size = (self.images[newest].shape[1], self.images[newest].shape[0])
-        span = [f for f in processed if old[0] <= f and backend.has_frame(f)]
-        poses = backend.poses_wc(span)
+        span = [f for f in processed if old[0] <= f and view.has_frame(f)]
+        poses = view.poses_wc(span)
         centres = np.array([poses[f][:3, 3] for f in span])
         arc = dict(zip(span, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))]))
-        pts = self._old_points(backend, old, hosted)
+        pts = self._old_points(view, old, hosted)
         scored = self._score_pairs(recent, pts, poses, arc, size)
         scored.sort()
         chosen: list[tuple[float, int, int]] = []
@@ -198,40 +228,34 @@ class ProximityDetector:
             if budget <= 0:
                 break
         if not parts:
-            return 0
+            return []
         if cfg.proximity_constraint == "pose":
-            return self._add_pose_constraints(backend, parts, poses, points_w, size[0])
+            return self._pose_constraints(view, parts, poses, points_w, size[0])
         # landmarks the backend froze (backend.active_keyframes) take no new observations: such a pair
         # becomes a pose constraint from the same measurements
-        frozen = [p for p in parts if backend.is_frozen(p[2]).any()]
-        parts = [p for p in parts if not backend.is_frozen(p[2]).any()]
-        used = self._add_pose_constraints(backend, frozen, poses, points_w, size[0]) if frozen else 0
+        frozen = [p for p in parts if view.is_frozen(p[2]).any()]
+        parts = [p for p in parts if not view.is_frozen(p[2]).any()]
+        out = self._pose_constraints(view, frozen, poses, points_w, size[0]) if frozen else []
         if not parts:
-            return used
+            return out
         host = np.concatenate([np.full(len(p[2]), p[0], np.int64) for p in parts])
         tgt = np.concatenate([np.full(len(p[2]), p[1], np.int64) for p in parts])
         z0 = np.zeros((0,), np.int64)
         batch = FactorBatch(host, np.concatenate([p[2] for p in parts]).astype(np.int64), tgt,
                             np.concatenate([p[3] for p in parts]), np.concatenate([p[4] for p in parts]),
                             z0, z0, np.zeros((0, 2)), np.zeros((0,)), np.zeros((0, 3), np.uint8))
-        try:
-            ids = list(backend.add(batch))
-        except ValueError as exc:  # the backend validates the batch and changes nothing
-            log.warning("proximity edges not inserted: %s", exc)
-            return 0
-        # factor ids come back in edge order (only edges at or above the backend's min weight are inserted)
-        for i, j, pid, _, _, flow in parts:
-            self._linked.add((i, j))
-            self.links.append(ProximityEdge(i, j, len(pid), flow, []))
-        self.links[-1].factor_ids = ids  # the round's factors (removable together)
-        log.info("proximity: %d edges over %d pairs (%s)", len(host), len(parts),
-                 ", ".join(f"{p[0]}-{p[1]}" for p in parts))
-        return int(len(host)) + used
+        for i, j, *_ in parts:
+            self._linked.add((i, j))  # not proposed again
+        # inserted after the pose constraints, as one batch (factor ids come back in edge order)
+        out.append(ObservationProposal(batch, [(i, j, len(pid), flow) for i, j, pid, _, _, flow in parts]))
+        return out
 
-    def _add_pose_constraints(self, backend, parts, poses, points_w, width: int) -> int:
-        """Each measured pair as one BetweenFactorPose3 from PnP (loop/relative_pose.py); returns the
-        observations used (PnP inliers), as the reprojection path returns its edges."""
-        used, added, found = 0, [], []
+    def _pose_constraints(self, view: MapView, parts, poses, points_w, width: int) -> list[Proposal]:
+        """Each measured pair as one pose constraint from PnP (loop/relative_pose.py): between frames in the
+        optimisation, one `ConstraintProposal` for the round (each update linking old frames re-eliminates
+        the path between them); to a retired frame, a `RetiredLinkProposal` (the loop closer decides)."""
+        out: list[Proposal] = []
+        found, notes = [], []
         for i, j, _, got, _, flow in parts:
             P_w, T_wi = points_w[(i, j)], poses[i]
             P_i = (P_w - T_wi[:3, 3]) @ T_wi[:3, :3]
@@ -239,29 +263,17 @@ class ProximityDetector:
             if rel is None:
                 log.debug("proximity %d-%d: PnP found no consistent pose", i, j)
                 continue
-            if backend.is_retired(i):  # the old end is out of iSAM2: the loop closer decides
-                self._proposals.append((LoopConstraint(i, j, rel.T_ij[:3, :3].copy(), rel.T_ij[:3, 3].copy(), 1.0,
-                                                       rel.inliers, "proximity", measures_scale=False), rel, flow))
-                self._linked.add((i, j))  # not proposed again
-                used += rel.inliers
+            self._linked.add((i, j))  # not proposed again
+            if view.is_retired(i):
+                c = LoopConstraint(i, j, rel.T_ij[:3, :3].copy(), rel.T_ij[:3, 3].copy(), 1.0, rel.inliers,
+                                   "proximity", measures_scale=False)
+                out.append(RetiredLinkProposal(c, rel.T_ij, rel.covariance, flow))
                 continue
-            found.append((i, j, flow, rel))
-        if not found:
-            return used
-        try:  # one update for the round: each update linking old frames re-eliminates the path between them
-            ids = list(backend.add_pose_constraints([(i, j, rel.T_ij, rel.covariance, True)
-                                                     for i, j, _, rel in found]))
-        except ValueError as exc:
-            log.warning("proximity constraints not inserted: %s", exc)
-            return used
-        for (i, j, flow, rel), fid in zip(found, ids):
-            self._linked.add((i, j))
-            self.links.append(ProximityEdge(i, j, rel.inliers, flow, [fid]))
-            used += rel.inliers
-            added.append(f"{i}-{j} ({rel.inliers} inliers, {rel.residual_px:.2f} px)")
-        if added:
-            log.info("proximity: %d pose constraints (%s)", len(added), ", ".join(added))
-        return used
+            found.append(((i, j, rel.T_ij, rel.covariance, True), (i, j, rel.inliers, flow)))
+            notes.append(f"{i}-{j} ({rel.inliers} inliers, {rel.residual_px:.2f} px)")
+        if found:
+            out.insert(0, ConstraintProposal([c for c, _ in found], [p for _, p in found], ", ".join(notes)))
+        return out
 
     def summary(self) -> list[dict]:
         return [l.as_dict() for l in self.links]

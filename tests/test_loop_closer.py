@@ -15,8 +15,10 @@ import pytest
 
 from dinovo_slam.backend.pose_graph import optimize_pose_graph
 from dinovo_slam.config import LoopConfig
+from dinovo_slam.loop.classical import ClassicalDetector
 from dinovo_slam.loop.closer import LoopCloser
 from dinovo_slam.loop.vocabulary import train_vocabulary
+from dinovo_slam.map_io import ObservationLog
 from dinovo_slam.types import Estimate, FactorBatch, Frame, Intrinsics
 
 W, H, F = 320, 160, 200.0
@@ -72,7 +74,10 @@ def drift(k: int) -> np.ndarray:
 
 
 class FakeBackend:
+    """The loop closer's map: a read view (poses, points, the observation store) and the writer it asks."""
+
     def __init__(self) -> None:
+        self.observations = ObservationLog()
         self.poses: dict[int, np.ndarray] = {}
         self.points: dict[int, np.ndarray] = {}
         self.constraints: list[tuple[int, int]] = []
@@ -80,7 +85,19 @@ class FakeBackend:
         self.retired: set[int] = set()
         self.reseeds = 0
 
-    def add_frame(self, k: int) -> FactorBatch:
+    def add_frame(self, k: int) -> None:
+        self.observations.add(self._frame_batch(k))
+
+    def observed_in(self, f: int):
+        return self.observations.in_frame(f)
+
+    def hosted_by(self, f: int):
+        return self.observations.hosted_by(f)
+
+    def host_frames(self, start: int = 0) -> list[int]:
+        return self.observations.host_frames(start)
+
+    def _frame_batch(self, k: int) -> FactorBatch:
         self.poses[k] = drift(k) @ gt_pose(k)
         u, v = np.meshgrid(np.arange(4, W - 4, GRID), np.arange(4, H - 4, GRID))
         xy = np.c_[u.ravel(), v.ravel()].astype(float)
@@ -120,7 +137,7 @@ class FakeBackend:
     def estimate(self) -> Estimate:
         return Estimate(dict(self.poses), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3), np.uint8))
 
-    def reseed(self, poses, scales, constraints=()) -> list[int]:
+    def correct(self, poses, scales, constraints=()) -> list[int]:
         self.reseeds += 1
         self.poses.update({int(f): np.asarray(T) for f, T in poses.items()})
         return [self.add_pose_constraint(*c)[0] for c in constraints]
@@ -144,15 +161,13 @@ def run():
     vocab = train_vocabulary([image(k) for k in range(0, 120, 8)], words=64, seed=0)
     cfg = LoopConfig(classical=True, retrieval_separation=30, retrieval_score=0.04, temporal_consistency=3,
                      min_inliers=30, loop_cooldown=5)
-    closer = LoopCloser(cfg, INTR, optimize_pose_graph)
-    closer.classical.vocab = vocab
-    closer.classical.clear_database()
+    closer = LoopCloser(cfg, optimize_pose_graph, [ClassicalDetector(cfg, INTR, vocab)])
     backend = FakeBackend()
     for k in range(N):
         rgb = np.repeat(image(k)[:, :, None], 3, axis=2)
         closer.observe_frame(Frame(k, 0.1 * k, rgb, INTR))
-        closer.observe_batch(backend.add_frame(k))
-        closer.after_update(backend)
+        backend.add_frame(k)
+        closer.after_update(backend, backend)
     return closer, backend
 
 
@@ -191,7 +206,7 @@ def test_a_loop_the_map_later_contradicts_is_removed_by_factor_index() -> None:
     from dinovo_slam.loop.closer import AcceptedLoop
     from dinovo_slam.types import LoopConstraint
 
-    closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
+    closer = LoopCloser(LoopConfig(classical=True), optimize_pose_graph)
     backend = FakeBackend()
     for k in range(0, 60, 2):
         backend.poses[k] = gt_pose(k)
@@ -199,7 +214,7 @@ def test_a_loop_the_map_later_contradicts_is_removed_by_factor_index() -> None:
     good = AcceptedLoop(LoopConstraint(0, 58, rel[:3, :3], rel[:3, 3], 1.0, 40, "classical"), 0.5, 0, 0, [7])
     wrong = AcceptedLoop(LoopConstraint(0, 40, np.eye(3), np.zeros(3), 1.0, 40, "classical"), 0.5, 0, 0, [9])
     closer.loops = [good, wrong]
-    closer._check_loops(backend)
+    closer._check_loops(backend, backend)
     assert backend.removed == [9] and wrong.removed and not good.removed
     assert closer.stats()["removed"] == 1
 
@@ -208,7 +223,7 @@ def test_conflicting_loops_keep_the_better_supported_one() -> None:
     from dinovo_slam.loop.closer import AcceptedLoop
     from dinovo_slam.types import LoopConstraint
 
-    closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
+    closer = LoopCloser(LoopConfig(classical=True), optimize_pose_graph)
     backend = FakeBackend()
     for k in range(0, 120, 2):
         backend.poses[k] = gt_pose(k)
@@ -217,12 +232,12 @@ def test_conflicting_loops_keep_the_better_supported_one() -> None:
         rel = np.linalg.inv(gt_pose(0)) @ gt_pose(j)
         return LoopConstraint(0, j, rel[:3, :3], rel[:3, 3], scale, inliers, "classical")
 
-    assert closer._correct(backend, None, loop(110, 1.0, 40), 0.5)
+    assert closer._correct(backend, backend, loop(110, 1.0, 40), 0.5)
     # a weaker loop claiming a 25 % scale change at nearly the same place conflicts: rejected
-    assert not closer._correct(backend, None, loop(112, 1.25, 35), 0.5)
+    assert not closer._correct(backend, backend, loop(112, 1.25, 35), 0.5)
     assert len(closer.loops) == 1 and backend.removed == []
     # a stronger one that conflicts with the first replaces it (its factors leave the backend)
-    assert closer._correct(backend, None, loop(114, 1.25, 90), 0.5)
+    assert closer._correct(backend, backend, loop(114, 1.25, 90), 0.5)
     assert closer.loops[0].removed and backend.removed == closer.loops[0].factor_ids
     assert not closer.loops[1].removed
 
@@ -240,20 +255,89 @@ def test_a_loop_the_map_agrees_with_needs_no_correction() -> None:
     def loop(offset: float) -> LoopConstraint:  # the true relative pose, its translation moved sideways
         return LoopConstraint(0, 110, rel[:3, :3], rel[:3, 3] + [offset, 0.0, 0.0], 1.0, 40, "classical")
 
-    closer = LoopCloser(LoopConfig(classical=True), INTR, optimize_pose_graph)
+    closer = LoopCloser(LoopConfig(classical=True), optimize_pose_graph)
     step = 2 * STEP  # every other keyframe is in the map
     assert not closer._agrees(backend, loop(0.0))  # the map's first loop always corrects it
-    assert closer._correct(backend, None, loop(0.0), 0.5) and backend.reseeds == 1
+    assert closer._correct(backend, backend, loop(0.0), 0.5) and backend.reseeds == 1
     backend.constraints.clear()
     assert not closer._agrees(backend, loop(1.0 * step))  # both ends in iSAM2: a re-seed applies its scale
     backend.retired = {0}
     assert closer._agrees(backend, loop(1.0 * step)) and not closer._agrees(backend, loop(6.0 * step))
     rescaled = dataclasses.replace(loop(0.0), scale=1.3)  # a scale change beyond loop.correct_min_scale
     assert not closer._agrees(backend, rescaled)
-    off = LoopCloser(LoopConfig(classical=True, correct_min_steps=0.0), INTR, optimize_pose_graph)
+    off = LoopCloser(LoopConfig(classical=True, correct_min_steps=0.0), optimize_pose_graph)
     off.loops = list(closer.loops)
     assert not off._agrees(backend, loop(0.0))  # 0: every loop corrects the map
 
-    closer._accept(backend, loop(0.5 * step), 0.5)
+    closer._accept(backend, backend, loop(0.5 * step), 0.5)
     assert backend.reseeds == 1 and backend.constraints == [(0, 110)]
     assert not closer.loops[1].corrected and closer.summary()[1]["corrected"] is False
+
+
+def test_a_third_detector_plugs_in_through_the_protocol() -> None:
+    """Detectors only read the map and propose (loop/interfaces.py): a detector the closer has never heard of
+    that proposes the true revisit gets it judged, corrected through the writer and reported back."""
+    from dinovo_slam.loop.interfaces import LoopProposal, Rejection
+    from dinovo_slam.types import LoopConstraint
+
+    class OracleDetector:
+        name = "oracle"
+
+        def __init__(self) -> None:
+            self.timings: dict = {}
+            self.seen: list[int] = []
+            self.accepted_ids: list[list[int]] = []
+
+        def observe(self, fid, gray):
+            self.seen.append(fid)
+
+        def forget(self, fid):
+            pass
+
+        def observed(self):
+            return list(self.seen)
+
+        def clear(self):
+            pass
+
+        def propose(self, view, keyframe, ctx):
+            if keyframe != 120:
+                return []
+            rel = np.linalg.inv(gt_pose(0)) @ gt_pose(120)
+            return [Rejection(dict(frame_i=60, frame_j=120, reason="oracle: not a revisit")),
+                    LoopProposal(LoopConstraint(0, 120, rel[:3, :3], rel[:3, 3], 1.0, 99, "oracle"), 1.0)]
+
+        def accepted(self, proposal, factor_ids):
+            self.accepted_ids.append(list(factor_ids))
+
+        def summary(self):
+            return []
+
+    oracle = OracleDetector()
+    closer = LoopCloser(LoopConfig(), optimize_pose_graph, [oracle])
+    backend = FakeBackend()
+    for k in range(121):
+        closer.observe_gray(k, image(k))
+        backend.add_frame(k)
+        closer.after_update(backend, backend)
+    assert oracle.seen == list(range(121))
+    assert [l.constraint.source for l in closer.loops] == ["oracle"] and backend.reseeds == 1
+    assert oracle.accepted_ids == [closer.loops[0].factor_ids]
+    assert closer.rejected[0]["reason"] == "oracle: not a revisit"
+    # the drift at the revisit (about 2.4 units) is undone: the loop's frames sit where ground truth has them
+    rel = np.linalg.inv(backend.poses[0]) @ backend.poses[120]
+    before = np.linalg.inv(drift(0) @ gt_pose(0)) @ drift(120) @ gt_pose(120)
+    truth = np.linalg.inv(gt_pose(0)) @ gt_pose(120)
+    assert np.linalg.norm(rel[:3, 3] - truth[:3, 3]) < 0.5 * np.linalg.norm(before[:3, 3] - truth[:3, 3])
+    assert closer.stats()["oracle_calls"] == 121
+
+
+def test_the_map_services_view_cannot_write() -> None:
+    """The loop module reads the map through MapReader, which offers no write; the service writes."""
+    from dinovo_slam.mapping import MapReader, MapService
+
+    reads = {n for n in dir(MapReader) if not n.startswith("_")}
+    assert reads == {"has_frame", "frame_ids", "pose_wc", "poses_wc", "points_w", "is_frozen", "is_retired",
+                     "frame_scales", "pose_graph_edges", "observed_in", "hosted_by", "host_frames"}
+    writes = {"add_observations", "add_pose_constraints", "remove_factors", "correct"}
+    assert writes <= set(dir(MapService))

@@ -12,6 +12,7 @@ import pytest
 
 from dinovo_slam.config import FrontendConfig, LoopConfig
 from dinovo_slam.frontend.classical import ClassicalFrontend
+from dinovo_slam.loop.interfaces import ConstraintProposal, ObservationProposal
 from dinovo_slam.loop.proximity import ProximityDetector
 from dinovo_slam.types import FactorBatch, Intrinsics
 
@@ -36,8 +37,15 @@ AWAY = pose_x(25.0)  # a keyframe between the two, far away: the path went round
 
 
 class FakeBackend:
-    def __init__(self, poses: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> None:
+    """The map view the detector reads, and (for `insert`) the writes the loop closer would ask for."""
+
+    def __init__(self, poses: dict[int, np.ndarray], points: dict[int, np.ndarray],
+                 hosted: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         self.poses, self.points, self.batches, self.constraints = poses, points, [], []
+        self.hosted = hosted or {}
+
+    def hosted_by(self, f):
+        return self.hosted.get(f)
 
     def has_frame(self, f):
         return f in self.poses
@@ -69,6 +77,23 @@ class FakeBackend:
         return np.zeros(len(pids), bool)
 
 
+def run_round(det: ProximityDetector, backend: FakeBackend, processed: list[int]) -> int:
+    """One round as the loop closer plays it: the proposals inserted, the detector told. Returns the
+    observations used (edges, or PnP inliers of the pose constraints). The detector itself writes nothing."""
+    before = (len(backend.batches), len(backend.constraints))
+    used = 0
+    for p in det.run(backend, processed):
+        assert (len(backend.batches), len(backend.constraints)) == before  # proposals only
+        if isinstance(p, ObservationProposal):
+            det.accepted(p, backend.add(p.batch))
+            used += p.batch.num_edges
+        elif isinstance(p, ConstraintProposal):
+            det.accepted(p, backend.add_pose_constraints(p.constraints))
+            used += sum(n for _, _, n, _ in p.pairs)
+        before = (len(backend.batches), len(backend.constraints))
+    return used
+
+
 @pytest.fixture()
 def scene():
     tex = texture()
@@ -95,8 +120,8 @@ def revisit_round(scene, constraint: str):
     det = detector(cfg)
     det.observe(0, old_img)
     det.observe(100, new_img)
-    backend = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(step)}, pts)
-    return det, backend, det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)})
+    backend = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(step)}, pts, {0: (np.arange(len(xy)), xy)})
+    return det, backend, run_round(det, backend, [0, 50, 100])
 
 
 def test_links_the_overlapping_pair_at_the_measured_pixels(scene) -> None:
@@ -110,7 +135,7 @@ def test_links_the_overlapping_pair_at_the_measured_pixels(scene) -> None:
     np.testing.assert_allclose(b.target_xy, expected, atol=0.3)  # LK found the truth, not the prediction
     assert det.summary()[0]["frame_i"] == 0 and det.summary()[0]["source"] == "proximity"
     # a second round does not link the same pair again
-    assert det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)}) == 0
+    assert run_round(det, backend, [0, 50, 100]) == 0
 
 
 def test_no_link_when_too_close_in_time_or_far_in_view(scene) -> None:
@@ -120,13 +145,13 @@ def test_no_link_when_too_close_in_time_or_far_in_view(scene) -> None:
     det.observe(0, old_img)
     det.observe(20, new_img)
     hosted = {0: (np.arange(len(xy)), xy)}
-    assert det.run(FakeBackend({0: pose_x(0.0), 20: pose_x(step)}, pts), [0, 20], hosted) == 0  # 20 < 30 apart
+    assert run_round(det, FakeBackend({0: pose_x(0.0), 20: pose_x(step)}, pts, hosted), [0, 20]) == 0  # 20 < 30 apart
     det.observe(100, new_img)
-    far = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(3.0)}, pts)  # 60 px predicted flow
-    assert det.run(far, [0, 50, 100], hosted) == 0 and not far.batches
+    far = FakeBackend({0: pose_x(0.0), 50: AWAY, 100: pose_x(3.0)}, pts, hosted)  # 60 px predicted flow
+    assert run_round(det, far, [0, 50, 100]) == 0 and not far.batches
     # the view ahead: close in flow, but the path between the frames is no longer than their distance
-    ahead = FakeBackend({0: pose_x(0.0), 100: pose_x(step)}, pts)
-    assert det.run(ahead, [0, 100], hosted) == 0 and not ahead.batches
+    ahead = FakeBackend({0: pose_x(0.0), 100: pose_x(step)}, pts, hosted)
+    assert run_round(det, ahead, [0, 100]) == 0 and not ahead.batches
 
 
 def test_links_the_pair_by_one_pose_constraint_at_the_measured_motion(scene) -> None:
@@ -143,4 +168,4 @@ def test_links_the_pair_by_one_pose_constraint_at_the_measured_motion(scene) -> 
     sig = np.sqrt(np.diag(cov))
     assert np.all(sig > 0) and sig[3] < 0.5 * abs(true_x - step)  # x measured: the map's error is resolved at 2 sigma
     assert det.summary()[0]["inliers"] == n
-    assert det.run(backend, [0, 50, 100], {0: (np.arange(len(xy)), xy)}) == 0  # not linked twice
+    assert run_round(det, backend, [0, 50, 100]) == 0  # not linked twice
