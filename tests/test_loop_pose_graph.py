@@ -87,3 +87,40 @@ def test_pose_graph_rejects_unknown_frames() -> None:
     poses = {k: T for k, T in enumerate(circle())}
     with pytest.raises(ValueError, match="not in the pose graph"):
         optimize_pose_graph(poses, [LoopConstraint(0, 99, np.eye(3), np.zeros(3), 1.0, 30, "classical")])
+
+
+def test_a_long_graph_solved_over_chains_matches_the_full_solution(monkeypatch) -> None:
+    """Above REDUCE_ABOVE frames the graph is solved over every CHAIN_FRAMES-th frame and the loop ends, the
+    frames between following their chain: the correction matches the graph over every frame."""
+    import dinovo_slam.backend.pose_graph as pg
+
+    n, radius = 1200, 200.0
+    gt = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        T = np.eye(4)
+        T[:3, :3] = rot_y(-a)
+        T[:3, 3] = [radius * (1 - np.cos(a)), 0.0, radius * np.sin(a)]
+        gt.append(T)
+    est = [gt[0].copy()]
+    for k in range(1, n):
+        rel = np.linalg.inv(gt[k - 1]) @ gt[k]
+        rel[:3, :3] = rel[:3, :3] @ rot_y(0.0004)
+        rel[:3, 3] *= 1.0003 ** k
+        est.append(est[-1] @ rel)
+    poses = {k: est[k] for k in range(n)}
+    loops = []
+    for j, i in ((n - 1, 0), (n - 301, 899 - 600)):  # the loop's end, and one across it
+        rel = np.linalg.inv(gt[i]) @ gt[j]
+        loops.append(LoopConstraint(i, j, rel[:3, :3], rel[:3, 3], 1.0, 80, "classical", measures_scale=False))
+    reduced = optimize_pose_graph(poses, loops)
+    monkeypatch.setattr(pg, "REDUCE_ABOVE", 10**9)
+    full = optimize_pose_graph(poses, loops)
+    corr = np.array([np.linalg.norm(full.poses_wc[k][:3, 3] - est[k][:3, 3]) for k in range(n)])
+    diff = np.array([np.linalg.norm(reduced.poses_wc[k][:3, 3] - full.poses_wc[k][:3, 3]) for k in range(n)])
+    assert corr.max() > 5.0  # the drift the loops undo (the baseline: the uncorrected map)
+    assert diff.max() < 0.05 * corr.max() and np.median(diff) < 0.02 * np.median(corr)
+    s_red = np.array([reduced.scales[k] for k in range(n)])
+    s_full = np.array([full.scales[k] for k in range(n)])
+    assert np.abs(np.log(s_red / s_full)).max() < 0.05 * np.abs(np.log(s_full)).max()
+    assert len(reduced.loop_residuals) == 2
