@@ -17,14 +17,14 @@ def rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def circle() -> list[np.ndarray]:
+def circle(n: int = N, radius: float = RADIUS) -> list[np.ndarray]:
     """T_wc of a camera driving a circle in the x-z plane (y down), looking along the direction of travel."""
     out = []
-    for k in range(N):
-        a = 2 * np.pi * k / N
+    for k in range(n):
+        a = 2 * np.pi * k / n
         T = np.eye(4)
         T[:3, :3] = rot_y(-a)
-        T[:3, 3] = [RADIUS * (1 - np.cos(a)), 0.0, RADIUS * np.sin(a)]
+        T[:3, 3] = [radius * (1 - np.cos(a)), 0.0, radius * np.sin(a)]
         out.append(T)
     return out
 
@@ -94,14 +94,8 @@ def test_a_long_graph_solved_over_chains_matches_the_full_solution(monkeypatch) 
     frames between following their chain: the correction matches the graph over every frame."""
     import dinovo_slam.backend.pose_graph as pg
 
-    n, radius = 1200, 200.0
-    gt = []
-    for k in range(n):
-        a = 2 * np.pi * k / n
-        T = np.eye(4)
-        T[:3, :3] = rot_y(-a)
-        T[:3, 3] = [radius * (1 - np.cos(a)), 0.0, radius * np.sin(a)]
-        gt.append(T)
+    n = 1200
+    gt = circle(n, 200.0)
     est = [gt[0].copy()]
     for k in range(1, n):
         rel = np.linalg.inv(gt[k - 1]) @ gt[k]
