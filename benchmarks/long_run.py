@@ -9,7 +9,7 @@ the worker). Figures are given at each `--marks` frame count (cumulative: what a
 have shown), and per accepted loop the ground truth distance and angle between its two cameras.
 Writes WORK/long_run.json (and --json), a PNG of the curves (--plot), and prints a table.
 
-    .venv/bin/python benchmarks/long_run.py                                   # 4500 frames, kitti_loop
+    .venv/bin/python benchmarks/long_run.py                                   # 4500 frames, kitti_loop_long
     .venv/bin/python benchmarks/long_run.py --frames 1500 --no-loop-baseline  # shorter
 """
 from __future__ import annotations
@@ -152,7 +152,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=4500)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--size", default="640x192")
-    ap.add_argument("--preset", default="kitti_loop")
+    ap.add_argument("--preset", default="kitti_loop_long",
+                    help="kitti_loop_long: kitti_loop with the bounded map (200 active keyframes) it is measured with")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="KEY=VALUE for dinovo run")
     ap.add_argument("--marks", type=int, nargs="+", default=[1500, 3000, 4500])
     ap.add_argument("--no-loop-baseline", action="store_true", help="skip the run without loop closure")

@@ -288,3 +288,9 @@ def test_training_update_steps_must_let_every_clip_frame_join() -> None:
     with pytest.raises(ConfigError, match="init_iterations"):
         load_config("train", ["train.update_steps=14"])
     assert load_config("train", ["train.update_steps=14", "train.init_iterations=7"]).train.init_iterations == 7
+
+
+def test_the_long_drive_preset_is_kitti_loop_with_a_bounded_map() -> None:
+    # the settings the 4,500-frame tour is measured with (benchmarks/long_run.py)
+    assert load_config("kitti_loop_long") == load_config(
+        "kitti_loop", ["backend.active_keyframes=200", "backend.landmark_prior_px=200"])

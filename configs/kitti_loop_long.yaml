@@ -1,0 +1,10 @@
+# kitti_loop for long drives (KITTI 00-sized, thousands of frames with revisits): iSAM2 keeps the newest 200
+# keyframes (older ones retire with their landmarks frozen; loop corrections still move them through the
+# Sim(3) pose graph), so time and memory stay bounded. Landmark priors of 200 px keep iSAM2 solvable after
+# the many corrections of a long revisit (2000 lost batches on the 4,500-frame city tour).
+# The 4,500-frame tour (benchmarks/long_run.py, RESULTS.md) is measured with exactly these settings. On short
+# drives every frame in iSAM2 is more accurate (600 + 100 revisit: 0.285 m with kitti_loop, 0.758 m with this).
+base: kitti_loop
+backend:
+  active_keyframes: 200
+  landmark_prior_px: 200
