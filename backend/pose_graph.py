@@ -139,10 +139,10 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
         values.insert(SYM(f), S)
     graph.add(gtsam.PriorFactorSimilarity3(SYM(frames[0]), nodes[0],
                                            gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
-    chains = [_chain(rel, a, b) for a, b in zip(nodes_at[:-1], nodes_at[1:])]
+    chains = [_chain(rel, a, b) for a, b in zip(nodes_at[:-1], nodes_at[1:])]  # per node pair, a -> each frame
     edges = [*zip(node_frames[:-1], node_frames[1:]), *[(int(a), int(b)) for a, b, _ in more]]
     lengths = [b - a for a, b in zip(nodes_at[:-1], nodes_at[1:])] + [1] * len(more)
-    mats = np.concatenate([np.asarray(chains, float).reshape(-1, 4, 4),
+    mats = np.concatenate([np.asarray([c[-1] for c in chains], float).reshape(-1, 4, 4),
                            np.asarray([M for *_, M in more], float).reshape(-1, 4, 4)])
     for (a, b), n, S in zip(edges, lengths, to_similarity3_many(mats)):
         graph.add(gtsam.BetweenFactorSimilarity3(SYM(a), SYM(b), S,
@@ -168,7 +168,7 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
     M_nodes[:, :3, :3] = solved[:, :3, :3] * s_nodes[:, None, None]
     M_nodes[:, :3, 3] = solved[:, :3, 3] * s_nodes[:, None]
     M_nodes[:, 3, 3] = 1.0
-    M_all = _fill_chains(M_nodes, nodes_at, rel, len(frames))
+    M_all = _fill_chains(M_nodes, nodes_at, chains, len(frames))
     s_all = np.cbrt(np.linalg.det(M_all[:, :3, :3]))
     P_all = M_all.copy()
     P_all[:, :3, :3] /= s_all[:, None, None]
@@ -197,28 +197,26 @@ def _nodes(frames: list[int], touched: Sequence[tuple[int, int]]) -> list[int]:
     return out
 
 
-def _chain(rel: np.ndarray, a: int, b: int) -> np.ndarray:
-    """The relative Sim(3) from frame index a to b (a < b): the odometry between them, composed."""
-    M = rel[a].copy()
+def _chain(rel: np.ndarray, a: int, b: int) -> list[np.ndarray]:
+    """The relative Sim(3)s from frame index a to each of a+1 .. b (a < b): the odometry, composed; the last
+    is the chain's edge."""
+    out = [rel[a].copy()]
     for k in range(a + 1, b):
-        M = M @ rel[k]
-    return M
+        out.append(out[-1] @ rel[k])
+    return out
 
 
-def _fill_chains(M_nodes: np.ndarray, nodes_at: list[int], rel: np.ndarray, n: int) -> np.ndarray:
+def _fill_chains(M_nodes: np.ndarray, nodes_at: list[int], chains: list[list[np.ndarray]], n: int) -> np.ndarray:
     """Every frame's solved Sim(3) (4x4, [[s R, t], [0, 1]]): the nodes' as solved; a frame inside a chain
     a..b is placed by the odometry from a, plus the share (k - a) / (b - a) of the discrepancy that
     placement leaves at b (in a Sim(3) log), so the chain joins both of its solved ends."""
     out = np.zeros((n, 4, 4))
     out[nodes_at] = M_nodes
-    for (ia, ib), Ma, Mb in zip(zip(nodes_at[:-1], nodes_at[1:]), M_nodes[:-1], M_nodes[1:]):
+    for (ia, ib), Ma, Mb, chain in zip(zip(nodes_at[:-1], nodes_at[1:]), M_nodes[:-1], M_nodes[1:], chains):
         if ib - ia < 2:
             continue
-        along = [Ma]
-        for k in range(ia, ib):
-            along.append(along[-1] @ rel[k])  # frames ia .. ib by the odometry from a
-        miss = gtsam.Similarity3.Logmap(to_similarity3(np.linalg.inv(along[-1]) @ Mb))
+        miss = gtsam.Similarity3.Logmap(to_similarity3(np.linalg.inv(Ma @ chain[-1]) @ Mb))
         for k in range(ia + 1, ib):
             w = (k - ia) / (ib - ia)
-            out[k] = along[k - ia] @ from_similarity3(gtsam.Similarity3.Expmap(w * miss))
+            out[k] = Ma @ chain[k - ia - 1] @ from_similarity3(gtsam.Similarity3.Expmap(w * miss))
     return out

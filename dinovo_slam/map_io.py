@@ -142,14 +142,14 @@ def merge_estimates(estimates: list[Estimate]) -> Estimate:
 
 
 def build_map(est: Estimate, intrinsics: Intrinsics, image_size: tuple[int, int],
-              observations: ObservationLog | tuple[np.ndarray, np.ndarray, np.ndarray]) -> MapData:
-    """The map of a backend estimate; observations of points or frames it does not hold are dropped."""
+              observations: tuple[np.ndarray, np.ndarray, np.ndarray]) -> MapData:
+    """The map of a backend estimate; `observations` (point, frame, pixel: `ObservationLog.arrays`) of points
+    or frames it does not hold are dropped."""
     frame_ids = np.array(sorted(est.poses_wc), dtype=np.int64)
     poses = np.stack([est.poses_wc[int(f)] for f in frame_ids]) if frame_ids.size else np.zeros((0, 4, 4))
     finite = np.isfinite(est.points_w).all(axis=1)
     point_ids = np.asarray(est.point_ids, np.int64)[finite]
-    obs_point, obs_frame, obs_xy = observations.arrays() if isinstance(observations, ObservationLog) \
-        else observations
+    obs_point, obs_frame, obs_xy = observations
     keep = np.isin(obs_point, point_ids) & np.isin(obs_frame, frame_ids)
     return MapData(frame_ids, poses, intrinsics.as_array(), np.asarray(image_size, np.int64), point_ids,
                    np.asarray(est.points_w, np.float64)[finite], np.asarray(est.point_rgb, np.uint8)[finite],

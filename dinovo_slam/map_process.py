@@ -86,9 +86,6 @@ def _serve(inbox, outbox, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimat
            parent: int, log_level: int) -> None:
     """The worker's main loop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the pipeline decides
-    # one core is the worker's (the frontend has the others: pipeline.frontend_threads); numpy's BLAS would
-    # otherwise start a thread per core (on the tour, half a core of sgemm beside the frontend)
-    limit_threads(WORKER_THREADS)
     root = logging.getLogger()
     root.handlers[:] = [_OutboxHandler(outbox)]
     root.setLevel(log_level)
@@ -98,7 +95,10 @@ def _serve(inbox, outbox, cfg: Config, intrinsics: Intrinsics, flow: FlowEstimat
     except BaseException as exc:  # noqa: BLE001 - reported to the pipeline, which raises it
         outbox.put(("fatal", _sendable(exc)))
         return
-    limit_threads(WORKER_THREADS)  # again: the BLAS libraries the loop module's imports loaded (scipy's)
+    # one core is the worker's (the frontend has the others: pipeline.frontend_threads); numpy's and scipy's
+    # BLAS would otherwise start a thread per core (on the tour, half a core of sgemm beside the frontend).
+    # After the service is built: its imports loaded scipy's
+    limit_threads(WORKER_THREADS)
     outbox.put(("ready", service.loop_enabled))
     failed: BaseException | None = None
     while True:

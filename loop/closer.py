@@ -94,7 +94,6 @@ class LoopCloser:
         self.solve_pose_graph = solve_pose_graph
         self.detectors: list[LoopDetector] = list(detectors or [])
         self.processed: list[int] = []
-        self._done: set[int] = set()
         self._waiting: set[int] = set()  # keyframes whose patches were added, not yet in the backend's graph
         self._hosts_seen = 0  # how many of the map's host frames the closer has taken (MapView.host_frames)
         self._archived: list[AcceptedLoop] = []
@@ -109,9 +108,6 @@ class LoopCloser:
     @property
     def enabled(self) -> bool:
         return bool(self.detectors)
-
-    def detector(self, name: str) -> LoopDetector | None:
-        return next((d for d in self.detectors if d.name == name), None)
 
     # --- inputs ---------------------------------------------------------------------------------------
     def observe_frame(self, frame: Frame) -> None:
@@ -130,7 +126,6 @@ class LoopCloser:
     def new_map(self) -> None:
         """The map service started a new map segment (tracking was lost): loops never join the two maps."""
         log.info("new backend map: loop detection starts afresh")
-        self._done.clear()
         self._waiting.clear()
         self.processed.clear()
         self._archived += self.loops  # they belong to the finished map
@@ -145,7 +140,7 @@ class LoopCloser:
             return
         hosts = view.host_frames(self._hosts_seen)
         self._hosts_seen += len(hosts)
-        self._waiting.update(f for f in hosts if f not in self._done)
+        self._waiting.update(hosts)  # the store names each host once
         ready = sorted(f for f in self._waiting if view.has_frame(f))
         for fid in ready:
             self._waiting.discard(fid)
@@ -154,7 +149,6 @@ class LoopCloser:
             self.timings["keyframe"].append(time.perf_counter() - t0)
 
     def _process_keyframe(self, view: MapView, writer: MapWriter, fid: int) -> None:
-        self._done.add(fid)
         if self.processed:  # frames between the last keyframe and this one were dropped by the frontend
             last = self.processed[-1]
             for det in self.detectors:

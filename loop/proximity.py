@@ -233,8 +233,9 @@ class ProximityDetector:
             return self._pose_constraints(view, parts, poses, points_w, size[0])
         # landmarks the backend froze (backend.active_keyframes) take no new observations: such a pair
         # becomes a pose constraint from the same measurements
-        frozen = [p for p in parts if view.is_frozen(p[2]).any()]
-        parts = [p for p in parts if not view.is_frozen(p[2]).any()]
+        on_frozen = [bool(view.is_frozen(p[2]).any()) for p in parts]
+        frozen = [p for p, f in zip(parts, on_frozen) if f]
+        parts = [p for p, f in zip(parts, on_frozen) if not f]
         out = self._pose_constraints(view, frozen, poses, points_w, size[0]) if frozen else []
         if not parts:
             return out
