@@ -12,7 +12,7 @@ mkdir -p "$DEST"
 FRAMES=${FRAMES:-150}
 bench() { "$PY" benchmarks/frontend_speed.py --device cuda --height 196 --width 616 "$@"; }
 bench --config default --frames "$FRAMES" --out "$DEST/frontend_speed_default_cuda.json"
-bench --config default --frames "$FRAMES" --set frontend.dtype=bfloat16 --out "$DEST/frontend_speed_default_cuda_bf16.json"
+bench --config default --frames "$FRAMES" --set frontend.learned.dtype=bfloat16 --out "$DEST/frontend_speed_default_cuda_bf16.json"
 bench --config cpu --frames "$FRAMES" --out "$DEST/frontend_speed_cpu_cuda.json"
 bench --config default --memory --frames 1000 --out "$DEST/frontend_speed_default_cuda_memory.json"
 echo "results in $DEST" >&2

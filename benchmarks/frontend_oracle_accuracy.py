@@ -32,7 +32,7 @@ def run_preset(preset: str, seq_dir: Path, overrides: list[str]) -> dict:
     from dinovo_slam.frontend.oracle import install_oracle
     from dinovo_slam.trajectory import Trajectory
 
-    cfg = load_config(preset, ["frontend.kind=dinovo", "frontend.weights=random", "frontend.net=tiny",
+    cfg = load_config(preset, ["frontend.kind=dinovo", "frontend.learned.weights=random", "frontend.learned.net=tiny",
                                "runtime.device=cpu", *overrides])
     torch.manual_seed(cfg.runtime.seed)
     seq = open_sequence(seq_dir, DataConfig(multiple=4))

@@ -103,18 +103,18 @@ def main() -> None:
     from dinovo_slam.types import Frame
 
     frames = max(args.frames, 1000) if args.memory and args.frames < MEMORY_FILLED_AT else args.frames
-    overrides = [f"frontend.weights={args.weights}", f"runtime.device={args.device}"]
+    # a classical preset (default) is measured with its settings and the learned frontend
+    kind = [] if load_config(args.config).frontend.kind != "classical" else ["frontend.kind=dinovo"]
+    overrides = [*kind, f"frontend.learned.weights={args.weights}", f"runtime.device={args.device}"]
     if args.weights == "random":
         # an untrained operator's flow says nothing about motion: keep every frame during initialisation, and
         # keep every keyframe (random poses barely move, so keyframe removal would shrink the graph far below
         # the full window a moving camera gives: speed and memory are measured on the full window)
-        overrides += ["frontend.init_min_flow=0", "frontend.keyframe_thresh=0"]
+        overrides += ["frontend.learned.init_min_flow=0", "frontend.learned.keyframe_thresh=0"]
     overrides += args.overrides
     if args.threads is not None:
         overrides.append(f"runtime.threads={args.threads}")
     cfg = load_config(args.config, overrides)
-    if cfg.frontend.kind == "classical":
-        cfg = load_config(args.config, ["frontend.kind=dinovo", *overrides])
     if args.device == "cuda" and not torch.cuda.is_available():
         sys.exit("--device cuda: no CUDA device available")
     # the thread policy of `dinovo run` (runtime.threads; 0 leaves one core to the map worker process), so that
@@ -163,8 +163,8 @@ def main() -> None:
         stage_ms[stage] = 1000.0 * (stats.get(f"{stage}_s", 0.0) - before) / max(n_timed, 1)
     result = {
         "benchmark": "frontend_speed", "config": args.config, "kind": cfg.frontend.kind,
-        "net": cfg.frontend.net if cfg.frontend.weights == "random" else cfg.frontend.weights,
-        "device": args.device, "dtype": cfg.frontend.dtype, "threads": torch.get_num_threads(),
+        "net": cfg.frontend.learned.net if cfg.frontend.learned.weights == "random" else cfg.frontend.learned.weights,
+        "device": args.device, "dtype": cfg.frontend.learned.dtype, "threads": torch.get_num_threads(),
         "height": args.height, "width": args.width, "frames": len(order),
         "fps": n_timed / sum(timed), "wall_s": wall, "stage_ms_per_frame": stage_ms,
         "patches_per_frame": cfg.frontend.patches_per_frame, "patch_lifetime": cfg.frontend.patch_lifetime,

@@ -107,7 +107,7 @@ def cmd_generalise(args: argparse.Namespace) -> dict:
 TRACK_VARIANTS: dict[str, tuple[str | None, list[str]]] = {
     "ours": (None, ["frontend.kind=dinovo"]),
     "ours_random": (None, ["frontend.kind=dinovo", "frontend.selector=random"]),
-    "ours_wo_depth": (None, ["frontend.kind=dinovo", "frontend.depth_prior=false"]),
+    "ours_wo_depth": (None, ["frontend.kind=dinovo", "frontend.learned.depth_prior=false"]),
     "classical": ("default", ["frontend.kind=classical", "frontend.selector_cell=4"]),
     # the learned frontend's geometry with every flow right (frontend/oracle.py): what the preset can reach
     "oracle": (None, []),

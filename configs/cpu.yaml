@@ -2,12 +2,13 @@
 # the target (benchmarks/frontend_speed.py --config cpu). The update operator costs ~5 MFLOP per edge per
 # iteration, so the edge count is what this preset controls: fewer, better-spread patches (the paper's point:
 # the adaptive selector picks them), shorter patch lifetime and removal window, networks in bfloat16.
-# Needs weights: --weights FILE (or frontend.weights=random for benchmarks only).
+# Needs weights: --weights FILE (or frontend.learned.weights=random for benchmarks only).
 base: default
 frontend:
   kind: dinovo
-  net: vits14
-  dtype: bfloat16          # autocast for the networks and the correlation; bundle adjustment stays float64
+  learned:
+    net: vits14
+    dtype: bfloat16        # autocast for the networks and the correlation; bundle adjustment stays float64
   patches_per_frame: 32    # default 100
   selector_cell: 12        # larger cells spread the fewer patches over the image (49x154 map: 65 cells)
   patch_lifetime: 5        # default 13: edges per patch ~ 2 x lifetime

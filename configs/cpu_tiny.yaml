@@ -6,14 +6,15 @@
 base: cpu                # its short windows: training's edges span at most 3 clip members (edge_radius)
 frontend:
   kind: dinovo
-  net: tiny
-  dtype: float32
   patches_per_frame: 32
   selector_cell: 8
-  keyframe_thresh: 7.5     # default 15
-  # DPVO's motion probe (median |delta| of one update with no motion) keeps a keyframe before initialisation
-  # only above this; with this network it reads ~0.6-1.2 px whatever the frame gap (it does not measure motion
-  # yet), so it is off: every frame counts (the drives move from their first frame)
-  init_min_flow: 0.0       # default 2
+  learned:
+    net: tiny
+    dtype: float32
+    keyframe_thresh: 7.5   # default 15
+    # DPVO's motion probe (median |delta| of one update with no motion) keeps a keyframe before initialisation
+    # only above this; with this network it reads ~0.6-1.2 px whatever the frame gap (it does not measure
+    # motion yet), so it is off: every frame counts (the drives move from their first frame)
+    init_min_flow: 0.0     # default 2
 runtime:
   threads: 1               # a small network: one thread, the other core for the map worker

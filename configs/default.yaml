@@ -7,8 +7,9 @@ frontend:
   patch_lifetime: 13
   removal_window: 22
   keyframe_index: 4
-  keyframe_thresh: 15.0
   motion_damping: 0.5
+  # per-kind keys live in frontend.classical / frontend.learned (dinovo_slam/config.py); a preset of
+  # one kind sets only its own section, so that `--set frontend.kind=...` can switch it
 backend:
   enabled: true
   relinearize_threshold: 0.1

@@ -47,7 +47,7 @@ def run(
     config: ConfigOpt = None,
     set_: SetOpt = None,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="output root (default runs/<sequence>)")] = None,
-    weights: Annotated[Optional[str], typer.Option("--weights", help="frontend weights (frontend.weights)")] = None,
+    weights: Annotated[Optional[str], typer.Option("--weights", help="frontend weights (frontend.learned.weights)")] = None,
     viewer: Annotated[bool, typer.Option("--viewer", help="live view with rerun (output.viewer=true)")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
@@ -58,7 +58,7 @@ def run(
     _setup_logging(verbose)
     overrides = list(set_ or [])
     if weights is not None:
-        overrides.append(f"frontend.weights={weights}")
+        overrides.append(f"frontend.learned.weights={weights}")
     if viewer:
         overrides.append("output.viewer=true")
     cfg = load_config(config, overrides)

@@ -5,6 +5,7 @@ override the parent's. Command-line overrides (`frontend.patches_per_frame=96`) 
 """
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,40 +38,99 @@ class DataConfig(Section):
     fps: float = Field(30.0, gt=0.0, description="timestamps for sources without them (video, camera)")
 
 
-class FrontendConfig(Section):
-    kind: Literal["classical", "dinovo", "dpvo"] = "classical"
-    weights: str | None = Field(None, description="learned frontends: a checkpoint file (ours, Depth Anything v2 "
-                                "ViT-S after training, DPVO's dpvo.pth), or `random` for an untrained network "
-                                "(tests and benchmarks only); none = an error naming the options")
-    net: Literal["vits14", "tiny"] = Field("vits14", description="architecture of a `random` dinovo network "
-                                            "(tiny: the reduced ViT for tests); checkpoints carry their own")
-    patches_per_frame: int = Field(100, ge=4, le=2048)
-    patch_size: int = Field(3, ge=1, le=9)
-    selector: Literal["adaptive", "random", "grid"] = "adaptive"
-    selector_cell: int = Field(8, ge=1, le=64, description="n for the n x n cell maxima (pixels at 1/4 res)")
-    optimization_window: int = Field(10, ge=2, le=64)
-    patch_lifetime: int = Field(13, ge=2, le=64)
-    removal_window: int = Field(22, ge=4, le=128)
-    keyframe_index: int = Field(4, ge=2, le=32)
-    keyframe_thresh: float = Field(15.0, ge=0.0)
-    motion_model: Literal["damped_linear", "static"] = "damped_linear"
-    motion_damping: float = Field(0.5, ge=0.0, le=1.0)
-    init_frames: int = Field(8, ge=3, le=64)
-    init_min_flow: float = Field(2.0, ge=0.0)
-    init_iters: int = Field(12, ge=1, le=100)
-    update_iters: int = Field(1, ge=1, le=20, description="update iterations per frame after init")
-    ba_iters: int = Field(2, ge=1, le=20)
-    ba_damping: float = Field(1e-4, gt=0.0)
-    max_residual: float = Field(128.0, gt=0.0)
-    depth_prior: bool = True
-    # classical frontend (Lucas-Kanade)
+class ClassicalFrontendConfig(Section):
+    """Keys of the weight-free frontend (`frontend.kind=classical`); its patch graph is at image resolution."""
+    keyframe_thresh: float = Field(15.0, ge=0.0, description="a keyframe whose neighbours' mean Lucas-Kanade "
+                                   "flow is below this (image pixels) is dropped")
+    init_min_flow: float = Field(2.0, ge=0.0, description="before initialisation a frame is kept only if the "
+                                 "median Lucas-Kanade flow to the previous one is at least this (image pixels)")
     # 11 px: a 21 px window averages the motion that varies inside it on near, expanding and shearing surfaces
     # (the road), so their flow came out short and the scale drifted (benchmarks/lk_accuracy.py, RESULTS.md)
     lk_window: int = Field(11, ge=5, le=63, description="Lucas-Kanade window (pixels)")
     lk_levels: int = Field(3, ge=0, le=6)
     lk_fb_sigma: float = Field(3.0, gt=0.0, description="forward-backward error (px) at which weight halves")
     lk_photo_sigma: float = Field(100.0, gt=0.0, description="mean patch error (grey levels) at which weight halves")
+
+
+class LearnedFrontendConfig(Section):
+    """Keys of the learned frontends (`frontend.kind=dinovo` or `dpvo`); their patch graph is at 1/4 resolution."""
+    weights: str | None = Field(None, description="a checkpoint file (ours, Depth Anything v2 ViT-S after "
+                                "training, DPVO's dpvo.pth), or `random` for an untrained network (tests and "
+                                "benchmarks only); none = an error naming the options")
+    net: Literal["vits14", "tiny"] = Field("vits14", description="architecture of a `random` dinovo network "
+                                            "(tiny: the reduced ViT for tests); checkpoints carry their own")
+    keyframe_thresh: float = Field(15.0, ge=0.0, description="a keyframe whose neighbours' mean flow is below "
+                                   "this (1/4-resolution pixels, DPVO's measure) is dropped")
+    init_min_flow: float = Field(2.0, ge=0.0, description="DPVO's motion probe: before initialisation a frame is "
+                                 "kept only if one update with no motion moves its patches by at least this "
+                                 "median (1/4-resolution pixels)")
+    motion_model: Literal["damped_linear", "static"] = "damped_linear"
+    depth_prior: bool = Field(True, description="new patches start at the predicted inverse depth, rescaled as "
+                              "in the paper; false: DPVO's median of the last keyframes (Ours(w/o depth))")
     dtype: Literal["float32", "float64", "bfloat16"] = "float32"
+
+
+LEARNED_KINDS = ("dinovo", "dpvo")
+# keys that were in `frontend` itself before the per-kind sections (the error names where each went)
+_MOVED_FRONTEND_KEYS = {**{k: ("classical",) for k in ("lk_window", "lk_levels", "lk_fb_sigma", "lk_photo_sigma")},
+                        **{k: ("learned",) for k in ("weights", "net", "motion_model", "depth_prior", "dtype")},
+                        "keyframe_thresh": ("classical", "learned"), "init_min_flow": ("classical", "learned")}
+
+
+class FrontendConfig(Section):
+    """The patch graph and window both frontends build, plus one section per kind for what only it means."""
+    kind: Literal["classical", "dinovo", "dpvo"] = "classical"
+    patches_per_frame: int = Field(100, ge=4, le=2048)
+    selector: Literal["adaptive", "random", "grid"] = "adaptive"
+    selector_cell: int = Field(8, ge=1, le=64, description="n for the n x n cell maxima (pixels at 1/4 res)")
+    optimization_window: int = Field(10, ge=2, le=64)
+    patch_lifetime: int = Field(13, ge=2, le=64)
+    removal_window: int = Field(22, ge=4, le=128)
+    keyframe_index: int = Field(4, ge=2, le=32)
+    motion_damping: float = Field(0.5, ge=0.0, le=1.0)
+    init_frames: int = Field(8, ge=3, le=64)
+    init_iters: int = Field(12, ge=1, le=100)
+    update_iters: int = Field(1, ge=1, le=20, description="update iterations per frame after init")
+    ba_iters: int = Field(2, ge=1, le=20)
+    ba_damping: float = Field(1e-4, gt=0.0)
+    max_residual: float = Field(128.0, gt=0.0)
+    classical: ClassicalFrontendConfig = Field(default_factory=ClassicalFrontendConfig)
+    learned: LearnedFrontendConfig = Field(default_factory=LearnedFrontendConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_keys(cls, data: Any) -> Any:
+        # a preset or override written for the flat section: say where the key lives now
+        if isinstance(data, dict):
+            for key in data:
+                if key == "patch_size":
+                    raise ValueError("frontend.patch_size is gone: a learned network's patch size is its "
+                                     "checkpoint's (the key never changed a run)")
+                if key in _MOVED_FRONTEND_KEYS:
+                    where = " or ".join(f"frontend.{s}.{key}" for s in _MOVED_FRONTEND_KEYS[key])
+                    raise ValueError(f"frontend.{key} is now {where} (per-kind sections: the two frontends "
+                                     "measure it differently or only one has it)")
+        return data
+
+    @model_validator(mode="after")
+    def _only_its_own_section(self) -> "FrontendConfig":
+        # a key that means nothing for the chosen kind is an error, not silently ignored; a value equal to the
+        # default is not a setting (an effective config's dump holds both sections and must load again)
+        other = "learned" if self.kind == "classical" else "classical"
+        section = getattr(self, other)
+        defaults = type(section)()
+        given = [k for k in section.model_fields_set if getattr(section, k) != getattr(defaults, k)]
+        if given:
+            keys = ", ".join(f"frontend.{other}.{k}" for k in sorted(given))
+            raise ValueError(f"{keys}: not used by frontend.kind={self.kind} (only by "
+                             f"{'classical' if other == 'classical' else ' / '.join(LEARNED_KINDS)}: set "
+                             "frontend.kind)")
+        return self
+
+    @property
+    def keyframe_thresh(self) -> float:
+        """The chosen kind's keyframe threshold (in the pixels of its patch graph)."""
+        return (self.classical if self.kind == "classical" else self.learned).keyframe_thresh
 
 
 class BackendConfig(Section):
@@ -323,16 +383,39 @@ def _format_validation(exc: ValidationError) -> str:
         key = ".".join(str(x) for x in err["loc"])
         if err["type"] == "extra_forbidden":
             lines += [f"unknown config key '{k}'" for k in _leaf_keys(key, err.get("input"))]
+        elif err["type"] == "value_error" and isinstance(err.get("input"), dict):
+            # a section's own check (its message names the keys): the section's whole input says nothing more
+            lines.append(str(err["msg"]).removeprefix("Value error, "))
         else:
             lines.append(f"config key '{key}': {err['msg']} (got {err.get('input')!r})")
     return "; ".join(lines)
 
 
+def _kind_section(kind: Any) -> str:
+    return "learned" if kind in LEARNED_KINDS else "classical"
+
+
+def _drop_other_kind_section(tree: dict[str, Any], overrides: list[tuple[list[str], Any]]) -> None:
+    """`-c cpu_tiny --set frontend.kind=classical`: the preset's section for the kind it was written for goes
+    (it would mean nothing for the new kind); a key of that section given on the command line is still an error."""
+    kinds = [v for parts, v in overrides if parts == ["frontend", "kind"]]
+    frontend = tree.get("frontend")
+    if not kinds or not isinstance(frontend, dict):
+        return
+    old, new = _kind_section(frontend.get("kind", "classical")), _kind_section(kinds[-1])
+    if old != new and isinstance(frontend.get(old), dict):
+        dropped = frontend.pop(old)
+        logging.getLogger("dinovo_slam.config").info(
+            "frontend.kind=%s: the preset's frontend.%s keys (%s) do not apply and are dropped",
+            kinds[-1], old, ", ".join(dropped))
+
+
 def load_config(preset: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Load a preset (default: `default`), apply dotted overrides, validate."""
     tree = _read_yaml(preset_path(preset or "default"))
-    for text in overrides or []:
-        parts, value = parse_override(text)
+    parsed = [parse_override(text) for text in overrides or []]
+    _drop_other_kind_section(tree, parsed)
+    for parts, value in parsed:
         _apply_override(tree, parts, value)
     try:
         return Config.model_validate(tree)

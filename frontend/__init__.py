@@ -19,12 +19,13 @@ def build_frontend(cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "c
         from .classical import ClassicalFrontend
 
         return ClassicalFrontend(cfg, intrinsics, device=device, seed=seed)
-    if cfg.weights in (None, "none", ""):
+    weights = cfg.learned.weights
+    if weights in (None, "none", ""):
         raise WeightsError(
             f"frontend.kind={cfg.kind} needs trained weights, and none were given. Options: "
-            "--weights FILE (or --set frontend.weights=FILE) with a dinovo-slam checkpoint, "
+            "--weights FILE (or --set frontend.learned.weights=FILE) with a dinovo-slam checkpoint, "
             "depth_anything_v2_vits.pth plus training (dinovo train), DPVO's dpvo.pth for frontend.kind=dpvo; "
-            "--set frontend.weights=random for an untrained network (tests and benchmarks only); "
+            "--set frontend.learned.weights=random for an untrained network (tests and benchmarks only); "
             "or --set frontend.kind=classical, the weight-free frontend")
     from .learned import STRIDE, LearnedFrontend
 
@@ -37,18 +38,18 @@ RANDOM_WEIGHTS = "random"
 
 
 def _learned_net(cfg: FrontendConfig, device: str, seed: int):
-    """The network of a learned frontend: loaded from `cfg.weights`, or untrained for `random` (loudly)."""
-    if cfg.weights != RANDOM_WEIGHTS:
+    """The network of a learned frontend: loaded from `cfg.learned.weights`, or untrained for `random` (loudly)."""
+    if cfg.learned.weights != RANDOM_WEIGHTS:
         from .weights import load_net
 
-        return load_net(cfg.weights, cfg.kind, device)
+        return load_net(cfg.learned.weights, cfg.kind, device)
     import torch
 
     from .nets.model import NetConfig
     from .weights import build_net
 
-    net_config = NetConfig.preset(cfg.kind, cfg.net if cfg.kind == "dinovo" else None)
-    log.warning("frontend.weights=random: an untrained %s network (%s): tracking will be poor; for tests and "
+    net_config = NetConfig.preset(cfg.kind, cfg.learned.net if cfg.kind == "dinovo" else None)
+    log.warning("frontend.learned.weights=random: an untrained %s network (%s): tracking will be poor; for tests and "
                 "benchmarks", cfg.kind, net_config.backbone)
     with torch.random.fork_rng(devices=[]):  # the seed fixes the net without touching the caller's RNG
         torch.manual_seed(seed)

@@ -65,8 +65,9 @@ class ClassicalFrontend(WindowOutputs):
         self.device = torch.device(device)
         self.dtype = torch.float64  # BA in double: the classical graph is small and float32 loses depth precision
         self.graph = PatchGraph()
-        self.lk = PyramidCache(LKParams(window=cfg.lk_window, levels=cfg.lk_levels, fb_sigma=cfg.lk_fb_sigma,
-                                        photo_sigma=cfg.lk_photo_sigma))
+        self.lk = PyramidCache(LKParams(window=cfg.classical.lk_window, levels=cfg.classical.lk_levels,
+                                        fb_sigma=cfg.classical.lk_fb_sigma,
+                                        photo_sigma=cfg.classical.lk_photo_sigma))
         self.generator = torch.Generator().manual_seed(seed)
         self.initialized = False
         self.image_size: tuple[int, int] | None = None
@@ -125,7 +126,7 @@ class ClassicalFrontend(WindowOutputs):
             return
         ids, res = self._track_live(prev, fid, self.graph.pose_cw[prev], use_reprojection=False)
         flow = np.linalg.norm(res.xy[res.ok] - self.graph.p_last_xy[self.graph.rows(ids[res.ok])], axis=1)
-        if flow.size == 0 or np.median(flow) < self.cfg.init_min_flow:
+        if flow.size == 0 or np.median(flow) < self.cfg.classical.init_min_flow:
             # too little motion: not a keyframe; keep tracking from the previous one
             self.nonkey[fid] = (prev, np.eye(4))
             self.lk.drop(fid)
@@ -474,7 +475,7 @@ class ClassicalFrontend(WindowOutputs):
 
     def _add_patches(self, fid: int, rgb: np.ndarray, gray: np.ndarray, invd: float) -> None:
         t0 = time.perf_counter()
-        border = self.cfg.lk_window // 2 + 2
+        border = self.cfg.classical.lk_window // 2 + 2
         prior = torch.from_numpy(structure_prior(gray, stride=4, border=border))
         num = self.cfg.patches_per_frame * (1 if self.initialized else INIT_PATCH_FACTOR)
         xy = select_patches(prior, num, self.cfg.selector_cell, mode=self.cfg.selector,

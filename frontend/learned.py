@@ -61,13 +61,13 @@ class LearnedFrontend(WindowOutputs):
     def __init__(self, cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "cpu", seed: int = 0,
                  net: nn.Module | None = None) -> None:
         if net is None:
-            raise ValueError("LearnedFrontend needs a network (see frontend.weights)")
+            raise ValueError("LearnedFrontend needs a network (see frontend.learned.weights)")
         self.cfg = cfg
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         ncfg = net.net_config
         self.P = int(ncfg.patch_size)
-        self.amp = cfg.dtype == "bfloat16"
+        self.amp = cfg.learned.dtype == "bfloat16"
         self.feature_dtype = torch.bfloat16 if self.amp else torch.float32
         self.K = intrinsics.scaled(1.0 / STRIDE, 1.0 / STRIDE).as_array()
         self.K_t = torch.as_tensor(self.K, dtype=BA_DTYPE, device=self.device)
@@ -121,7 +121,7 @@ class LearnedFrontend(WindowOutputs):
         prev = g.keyframes[-1]
         if not self.initialized:
             self.store.add(fid, maps)
-            if self._motion_probe(prev, fid) < self.cfg.init_min_flow:
+            if self._motion_probe(prev, fid) < self.cfg.learned.init_min_flow:
                 self.store.drop(fid)  # too little motion: not a keyframe
                 self.nonkey[fid] = (prev, np.eye(4))
                 return FactorBatch.empty()
@@ -216,7 +216,7 @@ class LearnedFrontend(WindowOutputs):
             return torch.rand(n, generator=self.generator, dtype=torch.float64).numpy()  # DPVO
         sel = np.isin(g.p_host, g.keyframes[-DPVO_DEPTH_FRAMES:])
         out = np.full(n, float(np.median(g.p_invd[sel])) if sel.any() else INIT_INV_DEPTH)
-        if self.cfg.depth_prior and self.has_prior:
+        if self.cfg.learned.depth_prior and self.has_prior:
             # d * |D_{j-1,j-2}| * median(D_j) / sum(D_{j-1,j-2}), read as: the optimised inverse depths of
             # the last two keyframes' patches (median) over the network's predictions for them (mean) --
             # the factor that brings the prediction to the window's scale. Patches without a positive
@@ -231,7 +231,7 @@ class LearnedFrontend(WindowOutputs):
     # --- the graph ------------------------------------------------------------------------------------
     def _predict_pose(self) -> np.ndarray:
         kf = self.graph.keyframes
-        if len(kf) < 2 or self.cfg.motion_model == "static":
+        if len(kf) < 2 or self.cfg.learned.motion_model == "static":
             return self.graph.pose_cw[kf[-1]].copy()
         return damped_linear_motion(self.graph.pose_cw[kf[-1]], self.graph.pose_cw[kf[-2]], self.cfg.motion_damping)
 

@@ -96,7 +96,7 @@ class WindowOutputs:
     # --- DPVO's window upkeep ------------------------------------------------------------------------
     def _remove_redundant_keyframe(self, flow: Callable[[int, int], float]) -> int | None:
         """DPVO's keyframe removal: the keyframe `keyframe_index` from the newest goes when the mean flow
-        between its two neighbours (`flow(i, j)`, both ways) is below `keyframe_thresh`; it becomes a
+        between its two neighbours (`flow(i, j)`, both ways) is below the kind's `keyframe_thresh`; it becomes a
         non-keyframe relative to the older neighbour. Returns the removed frame id."""
         g = self.graph
         kf = g.keyframes

@@ -123,7 +123,7 @@ def test_run_missing_weights_fails_before_processing(tiny_kitti: Path, tmp_path:
     assert "Traceback" not in res.stderr
     err = res.stderr
     assert "weights" in err
-    assert "--weights" in err and "frontend.weights" in err and "frontend.kind=classical" in err
+    assert "--weights" in err and "frontend.learned.weights" in err and "frontend.kind=classical" in err
     # no frame was processed: no trajectory, no metrics
     for name in ("trajectory_tum.txt", "trajectory_kitti.txt", "metrics.json"):
         assert not list(out.rglob(name)), name

@@ -75,7 +75,8 @@ def test_override_int_float_bool_str_null() -> None:
         "data.camera=image_2",
         "data.end=null",
         "data.start=5",
-        "frontend.weights=none",
+        "frontend.kind=dinovo",
+        "frontend.learned.weights=none",
     ])
     assert cfg.frontend.patches_per_frame == 96 and type(cfg.frontend.patches_per_frame) is int
     assert cfg.frontend.motion_damping == 0.25
@@ -85,7 +86,7 @@ def test_override_int_float_bool_str_null() -> None:
     assert cfg.data.camera == "image_2"
     assert cfg.data.end is None
     assert cfg.data.start == 5
-    assert cfg.frontend.weights == "none"
+    assert cfg.frontend.learned.weights == "none"
 
 
 def test_override_null_replaces_a_value_and_empty_means_null() -> None:
@@ -160,7 +161,7 @@ def test_unknown_section_in_preset_file_names_the_full_key(tmp_path: Path) -> No
     ("loop.proximity=maybe", "loop.proximity"),
     ("frontend.kind=orb", "frontend.kind"),
     ("runtime.device=gpu", "runtime.device"),
-    ("frontend.weights.x=1", "frontend.weights"),
+    ("frontend.learned.dtype=float16", "frontend.learned.dtype"),
 ])
 def test_wrong_type_names_the_key(override: str, key: str) -> None:
     with pytest.raises(ConfigError) as err:
@@ -238,9 +239,9 @@ def test_yaml_file_path_works_as_preset(tmp_path: Path) -> None:
 
 def test_yaml_file_without_base_starts_from_model_defaults(tmp_path: Path) -> None:
     f = tmp_path / "bare.yml"
-    f.write_text("frontend:\n  patch_size: 5\n")
+    f.write_text("frontend:\n  selector_cell: 5\n")
     cfg = load_config(f)
-    assert cfg.frontend.patch_size == 5 and cfg.runtime.threads == Config().runtime.threads
+    assert cfg.frontend.selector_cell == 5 and cfg.runtime.threads == Config().runtime.threads
 
 
 def test_empty_yaml_file_is_the_model_defaults(tmp_path: Path) -> None:
@@ -294,3 +295,44 @@ def test_the_long_drive_preset_is_kitti_loop_with_a_bounded_map() -> None:
     # the settings the 4,500-frame tour is measured with (benchmarks/long_run.py)
     assert load_config("kitti_loop_long") == load_config(
         "kitti_loop", ["backend.active_keyframes=200", "backend.landmark_prior_px=200"])
+
+
+# --- per-kind frontend sections ---------------------------------------------------------------------------
+
+def test_keyframe_threshold_is_the_chosen_kinds_own() -> None:
+    """The two frontends measure flow in different pixels (image vs 1/4 resolution): one key each."""
+    classical = load_config("default", ["frontend.classical.keyframe_thresh=9"])
+    learned = load_config("cpu_tiny")
+    assert classical.frontend.keyframe_thresh == 9.0
+    assert learned.frontend.keyframe_thresh == 7.5 and learned.frontend.classical.keyframe_thresh == 15.0
+
+
+@pytest.mark.parametrize("override, moved_to", [
+    ("frontend.lk_window=15", "frontend.classical.lk_window"),
+    ("frontend.weights=none", "frontend.learned.weights"),
+    ("frontend.keyframe_thresh=3", "frontend.classical.keyframe_thresh or frontend.learned.keyframe_thresh"),
+])
+def test_a_key_of_the_flat_frontend_section_names_where_it_went(override: str, moved_to: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config("default", [override])
+    assert moved_to in str(err.value)
+
+
+@pytest.mark.parametrize("preset, override, key", [
+    ("default", "frontend.learned.weights=w.pt", "frontend.learned.weights"),
+    ("cpu", "frontend.classical.lk_window=9", "frontend.classical.lk_window"),
+])
+def test_a_key_of_the_other_kind_is_an_error(preset: str, override: str, key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"{key}: not used by frontend.kind="):
+        load_config(preset, [override])
+
+
+def test_switching_kind_on_the_command_line_drops_the_presets_other_section() -> None:
+    """`-c cpu_tiny --set frontend.kind=classical` runs; the learned keys it set do not follow it, and one
+    given on the command line with it is still refused."""
+    cfg = load_config("cpu_tiny", ["frontend.kind=classical"])
+    assert cfg.frontend.kind == "classical" and cfg.frontend.learned == Config().frontend.learned
+    assert cfg.frontend.patches_per_frame == 32  # the shared keys stay
+    assert load_config("kitti_loop", ["frontend.kind=dinovo"]).loop.proximity is True
+    with pytest.raises(ConfigError, match="frontend.learned.net"):
+        load_config("cpu_tiny", ["frontend.kind=classical", "frontend.learned.net=tiny"])

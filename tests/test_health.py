@@ -207,7 +207,7 @@ def test_learned_frontend_reports_image_pixels():
     from dinovo_slam.frontend.learned import STRIDE
     from dinovo_slam.types import Intrinsics
 
-    cfg = load_config("default", ["frontend.kind=dinovo", "frontend.weights=random", "frontend.net=tiny"])
+    cfg = load_config("default", ["frontend.kind=dinovo", "frontend.learned.weights=random", "frontend.learned.net=tiny"])
     fe = build_frontend(cfg.frontend, Intrinsics(100.0, 100.0, 159.5, 47.5), "cpu", 0)
     assert fe.health_pixel_scale == STRIDE and fe.health_sample(0.05) is None
 

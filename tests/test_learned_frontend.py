@@ -26,11 +26,11 @@ from dinovo_slam.trajectory import Trajectory, read_trajectory
 from dinovo_slam.types import FactorBatch, Intrinsics
 
 # small enough to run in seconds: few patches, short window, 320x96 images (an 80x24 feature map)
-TINY = ["frontend.kind=dinovo", "frontend.weights=random", "frontend.net=tiny", "frontend.patches_per_frame=8",
+TINY = ["frontend.kind=dinovo", "frontend.learned.weights=random", "frontend.learned.net=tiny", "frontend.patches_per_frame=8",
         "frontend.patch_lifetime=4", "frontend.removal_window=6", "frontend.optimization_window=4",
         "frontend.keyframe_index=2", "frontend.init_frames=4", "frontend.init_iters=2",
         # an untrained update operator's flow says nothing about motion: keep every frame during init
-        "frontend.init_min_flow=0", "runtime.device=cpu", "runtime.threads=1", "output.save_plot=false"]
+        "frontend.learned.init_min_flow=0", "runtime.device=cpu", "runtime.threads=1", "output.save_plot=false"]
 FRAMES = 16  # used by the pipeline tests (of RENDERED frames: 64 frames make the loop with ~1.7 m per frame)
 RENDERED = 64
 ORACLE_FRAMES = 32
@@ -76,14 +76,14 @@ def test_dinovo_random_tiny_tracks_a_synthetic_drive_through_the_pipeline(small_
 
 def test_dpvo_random_in_bfloat16_runs(small_drive, tmp_path):
     """DPVO's encoders (random selection, DPVO's depth rule) with the networks under bfloat16 autocast."""
-    result = run(small_drive, tmp_path, "frontend.kind=dpvo", "frontend.dtype=bfloat16", "data.end=10")
+    result = run(small_drive, tmp_path, "frontend.kind=dpvo", "frontend.learned.dtype=bfloat16", "data.end=10")
     m = check_run(result, 10)
     assert m["initialized"] and m["frontend"] == "dpvo"
 
 
 def test_frames_without_enough_flow_never_initialise(small_drive, tmp_path):
     """DPVO's motion probe: with an unreachable init_min_flow every frame stays a non-keyframe."""
-    result = run(small_drive, tmp_path, "frontend.init_min_flow=1e9", "data.end=6")
+    result = run(small_drive, tmp_path, "frontend.learned.init_min_flow=1e9", "data.end=6")
     m = check_run(result, 6)
     assert not m["initialized"] and m["keyframes"] == 1
 
@@ -91,13 +91,13 @@ def test_frames_without_enough_flow_never_initialise(small_drive, tmp_path):
 def test_missing_weights_is_an_error_naming_the_options():
     for weights in (None, "none", ""):
         with pytest.raises(WeightsError) as exc:
-            build_frontend(FrontendConfig(kind="dinovo", weights=weights), INTR)
+            build_frontend(FrontendConfig(kind="dinovo", learned={"weights": weights}), INTR)
         msg = str(exc.value)
         assert "--weights" in msg and "frontend.kind=classical" in msg and "random" in msg
 
 
 def test_random_networks_are_seeded():
-    cfg = FrontendConfig(kind="dinovo", weights="random", net="tiny")
+    cfg = FrontendConfig(kind="dinovo", learned={"weights": "random", "net": "tiny"})
     a = build_frontend(cfg, INTR, seed=3).net.state_dict()
     b = build_frontend(cfg, INTR, seed=3).net.state_dict()
     c = build_frontend(cfg, INTR, seed=4).net.state_dict()
@@ -108,7 +108,7 @@ def test_random_networks_are_seeded():
 # --- known answers of the geometry around the networks ------------------------------------------------
 @pytest.fixture()
 def frontend() -> LearnedFrontend:
-    return build_frontend(FrontendConfig(kind="dinovo", weights="random", net="tiny"), INTR)
+    return build_frontend(FrontendConfig(kind="dinovo", learned={"weights": "random", "net": "tiny"}), INTR)
 
 
 def add_frame(fe: LearnedFrontend, fid: int, pose_cw: np.ndarray, invd: np.ndarray, pred: np.ndarray):
@@ -132,7 +132,7 @@ def test_depth_prior_rescales_predictions_to_the_window_scale(frontend):
     assert np.allclose(fe._new_inverse_depths(pred_new), [1.0, 3.0])
     # a patch without a positive prediction, and the w/o-depth ablation: DPVO's median of 3 keyframes (2)
     assert np.allclose(fe._new_inverse_depths(np.array([0.0, 1.5])), [2.0, 3.0])
-    fe.cfg = fe.cfg.model_copy(update={"depth_prior": False})
+    fe.cfg = fe.cfg.model_copy(update={"learned": fe.cfg.learned.model_copy(update={"depth_prior": False})})
     assert np.allclose(fe._new_inverse_depths(pred_new), 2.0)
 
 
@@ -155,7 +155,7 @@ def test_frozen_factors_are_in_full_resolution_pixels():
     assert np.allclose(out.target_xy, [[PIXEL_OFFSET, PIXEL_OFFSET], [10 * STRIDE + 1.5, 2.5 * STRIDE + 1.5]])
     assert np.allclose(out.new_patch_xy, [[3 * STRIDE + 1.5, 4 * STRIDE + 1.5]])
     # the quarter-resolution intrinsics follow the same pixel-centre convention
-    fe = build_frontend(FrontendConfig(kind="dinovo", weights="random", net="tiny"), INTR)
+    fe = build_frontend(FrontendConfig(kind="dinovo", learned={"weights": "random", "net": "tiny"}), INTR)
     x_full = 123.0
     u = (x_full - PIXEL_OFFSET) / STRIDE
     assert (u - fe.K[2]) / fe.K[0] == pytest.approx((x_full - INTR.cx) / INTR.fx)
@@ -187,7 +187,7 @@ def test_learned_graph_keeps_features_and_hidden_states_aligned_through_deletion
 def test_with_ground_truth_flow_the_frontend_recovers_the_trajectory(small_drive):
     """A perfect update operator: what remains is the frontend's own geometry (reprojection of the 1/4
     resolution patches, motion probe, window BA, keyframe removal, non-keyframe poses)."""
-    cfg = load_config("default", [*TINY, "frontend.init_min_flow=2"])
+    cfg = load_config("default", [*TINY, "frontend.learned.init_min_flow=2"])
     seq = open_sequence(small_drive, DataConfig(end=ORACLE_FRAMES))
     frames = {f.index: f for f in seq.frames()}
     fe = build_frontend(cfg.frontend, seq.intrinsics, "cpu", 0)

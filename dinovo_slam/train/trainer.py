@@ -110,7 +110,7 @@ def load_training_checkpoint(path: Path, state: TrainState) -> dict[str, Any]:
         raise WeightsError(f"{path}: not a readable training checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != TRAIN_CHECKPOINT_FORMAT:
         raise WeightsError(f"{path}: not a dinovo-slam training checkpoint (to start from model weights, give them "
-                           "as frontend.weights)")
+                           "as frontend.learned.weights)")
     net = state.net.module if hasattr(state.net, "module") else state.net
     net.load_state_dict(payload["model"])
     state.optimizer.load_state_dict(payload["optimizer"])
