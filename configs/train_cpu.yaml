@@ -11,7 +11,12 @@ train:
   init_weights: null
   match_dim: 32
   context_dim: 128
-  synthetic: ["driving_loop:300:11", "aliasing:300:12", "driving_loop:300:13"]
+  # twelve drives: with three (driving_loop 11, 13, aliasing 12) the flow error on unseen drives stayed at 2x the
+  # training drives' (3.82 against 1.77 px, RESULTS.md eleventh round); the city drives add intersections.
+  # Seeds 201-203 (learning_ladder.py's unseen drives) are never trained on.
+  synthetic: ["driving_loop:300:11", "aliasing:300:12", "driving_loop:300:13", "driving_loop:300:14",
+              "driving_loop:300:15", "driving_loop:300:16", "driving_loop:300:17", "driving_loop:300:18",
+              "driving_loop:300:19", "driving_loop:300:20", "city:300:21", "city:300:22"]
   synthetic_size: [320, 96]
   steps: 2500
   lr: 5.0e-4
