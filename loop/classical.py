@@ -81,38 +81,58 @@ class ClassicalDetector:
         self.vocab = vocab
         self.features: dict[int, OrbFeatures] = {}
         self.bows: dict[int, np.ndarray] = {}
+        # grey images of frames not yet known to be keyframes: ORB and its words (4x ORB's own time) are
+        # computed for keyframes only, when the closer processes one; the frontend drops the others
+        self._pending: dict[int, np.ndarray] = {}
         self._db_ids: list[int] = []
-        self._db: np.ndarray = np.zeros((0, vocab.size))
+        # word-major (K, capacity): a query reads only the rows of the words it contains (an inverted file)
+        self._db: np.ndarray = np.zeros((vocab.size, 0))
+        self._db_mass: np.ndarray = np.zeros((0,))  # each entry's L1 norm (1, or 0 for an image without words)
         self._streak: list[list[Candidate]] = []  # the candidates of the last queries
         self.rng = np.random.default_rng(seed)
 
     # --- per frame ----------------------------------------------------------------------------------
     def observe(self, fid: int, gray: np.ndarray) -> None:
-        f = orb_features(gray)
-        self.features[fid] = f
-        self.bows[fid] = self.vocab.bow(f.desc)
+        self._pending[fid] = gray
+
+    def _describe(self, fid: int) -> bool:
+        """ORB features and TF-IDF vector of an observed frame (computed once); False if never observed."""
+        gray = self._pending.pop(fid, None)
+        if gray is not None:
+            f = orb_features(gray)
+            self.features[fid] = f
+            self.bows[fid] = self.vocab.bow(f.desc)
+        return fid in self.bows
 
     def observed(self) -> list[int]:
-        return list(self.features)
+        return [*self.features, *self._pending]
 
     def forget(self, fid: int) -> None:
         self.features.pop(fid, None)
         self.bows.pop(fid, None)
+        self._pending.pop(fid, None)
 
     def _append(self, fid: int, bow: np.ndarray) -> None:
         n = len(self._db_ids)
-        if n == self._db.shape[0]:  # grow by doubling: appending stays O(1) amortised over long sequences
-            grown = np.zeros((max(64, 2 * n), self.vocab.size))
-            grown[:n] = self._db[:n]
+        if n == self._db.shape[1]:  # grow by doubling: appending stays O(1) amortised over long sequences
+            grown = np.zeros((self.vocab.size, max(64, 2 * n)))
+            grown[:, :n] = self._db[:, :n]
             self._db = grown
-        self._db[n] = bow
+            self._db_mass = np.concatenate([self._db_mass[:n], np.zeros(grown.shape[1] - n)])
+        self._db[:, n] = bow
+        self._db_mass[n] = bow.sum()
         self._db_ids.append(fid)
 
     def scores(self, bow: np.ndarray) -> np.ndarray:
+        """1 - |a - b|_1 / 2 against every database entry (1: the same words). For non-negative a and b,
+        |a - b|_1 = |a|_1 + |b|_1 - 2 sum(min(a, b)), and min is 0 wherever the query has no word: only the
+        query's words are read (~230 of 1,000; a dense difference cost 17x more at 2,500 keyframes)."""
         n = len(self._db_ids)
         if not n:
             return np.zeros((0,))
-        return 1.0 - 0.5 * np.abs(self._db[:n] - bow[None, :]).sum(axis=1)
+        words = np.flatnonzero(bow)
+        shared = np.minimum(self._db[words, :n], bow[words, None]).sum(axis=0)
+        return 1.0 - 0.5 * (self._db_mass[:n] + bow.sum()) + shared
 
     def retrieve(self, fid: int) -> list[Candidate]:
         """Up to TOP_K database keyframes scoring >= retrieval_score, far enough back, best first, each
@@ -151,8 +171,10 @@ class ClassicalDetector:
     def propose(self, view: MapView, keyframe: int, ctx: DetectionContext) -> Iterable[Proposal]:
         """Retrieval for every keyframe (temporal consistency needs each query); the candidates are verified
         lazily, best first, and only when loops are allowed: the closer stops at the first it accepts."""
-        if keyframe not in self.bows:
+        t0 = time.perf_counter()
+        if not self._describe(keyframe):
             return ()
+        self.timings["orb"].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         cands = self.query(keyframe)
         self.timings["retrieval"].append(time.perf_counter() - t0)
@@ -182,7 +204,8 @@ class ClassicalDetector:
         return []  # its loops are the closer's (AcceptedLoop)
 
     def clear_database(self) -> None:
-        self._db_ids, self._db, self._streak = [], np.zeros((0, self.vocab.size)), []
+        self._db_ids, self._streak = [], []
+        self._db, self._db_mass = np.zeros((self.vocab.size, 0)), np.zeros((0,))
 
     def reset_streak(self) -> None:
         self._streak = []

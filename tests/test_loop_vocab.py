@@ -109,3 +109,20 @@ def test_shipped_vocabulary_loads_and_is_small() -> None:
     assert DEFAULT_VOCABULARY.stat().st_size < 2_000_000
     v = Vocabulary.load()
     assert v.size >= 500 and (v.idf >= 0).all()
+
+
+def test_the_detectors_database_scores_are_dbow_scores(vocab: Vocabulary) -> None:
+    """The detector's inverted-file scoring reads only the query's words; it must equal DBoW's L1 score
+    against every entry, an image with no features included, across the database's growth."""
+    from dinovo_slam.config import LoopConfig
+    from dinovo_slam.loop.classical import ClassicalDetector
+    from dinovo_slam.types import Intrinsics
+
+    det = ClassicalDetector(LoopConfig(), Intrinsics(200.0, 200.0, W / 2, H / 2), vocab)
+    bows = [vocab.bow(orb_features(view(place(k % PLACES), k % 5, k % 3, 2.0, k)).desc) for k in range(70)]
+    bows[7] = np.zeros(vocab.size)  # a blank image: no words
+    for k, b in enumerate(bows):
+        det._append(k, b)  # 70 entries: the word-major table grows past its first 64 columns
+    for q in (bows[3], bows[7], bows[50]):
+        expected = np.array([bow_score(q, b) for b in bows])
+        assert np.allclose(det.scores(q), expected, atol=1e-12)
