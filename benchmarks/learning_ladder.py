@@ -41,6 +41,7 @@ from dinovo_slam.config import load_config  # noqa: E402
 from dinovo_slam.train.clips import ClipDataset  # noqa: E402
 from dinovo_slam.train.ladder import SMALLEST, flow_report, overfit, smallest_clip  # noqa: E402
 from dinovo_slam.train.objective import clip_loss  # noqa: E402
+from dinovo_slam.train.trainer import autocast  # noqa: E402
 from dinovo_slam.train.run import (build_training_net, objective_config, synthetic_sequences,  # noqa: E402
                                   training_architecture)
 
@@ -79,9 +80,11 @@ def cmd_overfit(args: argparse.Namespace) -> dict:
     net = build_training_net(cfg)
     obj = objective_config(cfg)
     res = overfit(net, clip, obj, args.steps, lr=args.lr, every=args.every, seed=args.seed,
-                  ground_truth_poses=args.ground_truth_poses, on_measure=lambda r: print(json.dumps(r), flush=True))
+                  ground_truth_poses=args.ground_truth_poses, on_measure=lambda r: print(json.dumps(r), flush=True),
+                  dtype=cfg.train.dtype)
     return {"rung": "overfit", "config": args.config, "overrides": args.overrides, "clip": clip.source,
-            "lr": args.lr, "ground_truth_poses": args.ground_truth_poses, "machine": _machine(), **res.as_dict()}
+            "lr": args.lr, "ground_truth_poses": args.ground_truth_poses, "dtype": cfg.train.dtype,
+            "machine": _machine(), **res.as_dict()}
 
 
 def cmd_generalise(args: argparse.Namespace) -> dict:
@@ -186,7 +189,8 @@ def cmd_speed(args: argparse.Namespace) -> dict:
             opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=1e-4)
 
             def step(k: int) -> None:
-                loss, _ = clip_loss(net, clips[k % len(clips)], 10**9, obj, torch.Generator().manual_seed(k))
+                with autocast(t.dtype, "cpu"):
+                    loss, _ = clip_loss(net, clips[k % len(clips)], 10**9, obj, torch.Generator().manual_seed(k))
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -200,6 +204,7 @@ def cmd_speed(args: argparse.Namespace) -> dict:
                          "steps_per_hour": round(3600 / s)})
             print(json.dumps(rows[-1]), flush=True)
     return {"rung": "speed", "config": args.config, "overrides": args.overrides, "machine": platform.node(),
+            "dtype": t.dtype,
             "clip_length": t.clip_length, "update_steps": t.update_steps, "patches_per_frame": t.patches_per_frame,
             "size": list(t.synthetic_size), "rows": rows}
 

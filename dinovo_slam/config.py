@@ -282,6 +282,10 @@ class TrainConfig(Section):
                                  "the next frame joins (DPVO: 8); then one frame joins per iteration")
     log_every: int = Field(10, ge=1)
     tensorboard: bool = True
+    dtype: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="bfloat16 autocast of the networks and the correlation (bundle adjustment and "
+                            "geometry stay float64); auto = bfloat16 on CUDA, float32 on the CPU (a CPU with "
+                            "AVX512-BF16 trains the reduced network ~1.5x faster in bfloat16)")
 
     @model_validator(mode="after")
     def _every_frame_joins(self) -> "TrainConfig":

@@ -26,6 +26,7 @@ from ..config import Config
 from .clips import Clip, ClipDataset
 from .objective import IterationTrace, ObjectiveConfig, clip_loss
 from .run import synthetic_sequences
+from .trainer import autocast
 
 MEASURE_STEP = 10**9  # a step beyond any structure-only phase: poses are estimated, not given
 
@@ -132,11 +133,12 @@ class OverfitResult:
 
 def overfit(net: nn.Module, clip: Clip, obj: ObjectiveConfig, steps: int, lr: float = 1e-3,
             grad_clip: float = 10.0, every: int = 25, seed: int = 0, ground_truth_poses: bool = False,
-            on_measure: Callable[[dict], None] | None = None) -> OverfitResult:
+            on_measure: Callable[[dict], None] | None = None, dtype: str = "float32") -> OverfitResult:
     """Train `net` on the single `clip` for `steps` steps (AdamW, `lr` falling linearly to a tenth, a fresh
     patch draw per step) and measure its flow error on that clip (fixed draw `seed`) before, every `every`
     steps and after. `ground_truth_poses`: every pose is given (the objective's structure-only phase), so the
-    flow error measures the update operator and the depths alone."""
+    flow error measures the update operator and the depths alone. `dtype`: the training steps' precision
+    (`train.dtype`); the measurements are float32."""
     obj = replace(obj, structure_only_steps=MEASURE_STEP + 1 if ground_truth_poses else 0)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
@@ -146,7 +148,8 @@ def overfit(net: nn.Module, clip: Clip, obj: ObjectiveConfig, steps: int, lr: fl
     t0 = time.perf_counter()
     net.train()
     for k in range(steps):
-        loss, _ = clip_loss(net, clip, MEASURE_STEP, obj, torch.Generator().manual_seed(seed + 1 + k))
+        with autocast(dtype, "cpu"):
+            loss, _ = clip_loss(net, clip, MEASURE_STEP, obj, torch.Generator().manual_seed(seed + 1 + k))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, grad_clip)

@@ -2,8 +2,8 @@
 
 One entry point for one process or several (`torchrun --nproc_per_node N -m dinovo_slam.cli train ...`):
 with WORLD_SIZE > 1 in the environment the model is wrapped in DistributedDataParallel, every rank takes its
-own share of the clips, and only rank 0 logs and writes checkpoints. Mixed precision (bfloat16 autocast) on
-CUDA. A checkpoint holds model, optimiser, scheduler, step and every RNG state, written atomically, so an
+own share of the clips, and only rank 0 logs and writes checkpoints. Mixed precision (bfloat16 autocast) by
+`train.dtype` (`autocast`; by default on CUDA only). A checkpoint holds model, optimiser, scheduler, step and every RNG state, written atomically, so an
 interrupted run (Ctrl-C, a crash, a time limit) resumes where the last checkpoint left it, bit for bit on the CPU.
 """
 from __future__ import annotations
@@ -48,6 +48,13 @@ class Distributed:
         """torchrun sets RANK / WORLD_SIZE / LOCAL_RANK; without them this is a single process."""
         return Distributed(int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)),
                            int(os.environ.get("LOCAL_RANK", 0)))
+
+
+def autocast(dtype: str, device: str):
+    """The training forward's precision context: `train.dtype` on `device` (auto: bfloat16 on CUDA only)."""
+    kind = "cuda" if str(device).startswith("cuda") else "cpu"
+    enabled = dtype == "bfloat16" or (dtype == "auto" and kind == "cuda")
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=enabled)
 
 
 def linear_decay(total_steps: int) -> Callable[[int], float]:
@@ -170,14 +177,13 @@ def train_loop(state: TrainState, cfg: TrainConfig, dataset, loss_fn: LossFn, ou
     out_dir = Path(out_dir)
     last = cfg.steps if max_steps is None else min(cfg.steps, state.step + max_steps)
     base = state.net.module if hasattr(state.net, "module") else state.net
-    use_amp = device.startswith("cuda")
     t0, first = time.perf_counter(), state.step
     try:
         while state.step < last:
             step = state.step
             clip = dataset[clip_order(len(dataset), seed, step, dist)]
             state.net.train()
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_amp):
+            with autocast(cfg.dtype, device):
                 loss, parts = loss_fn(state.net, clip, step)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"training loss is {loss.item()} at step {step} ({clip.source})")
