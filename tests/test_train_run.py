@@ -135,3 +135,14 @@ def test_bfloat16_training_steps_on_the_cpu_run_the_networks_in_bfloat16(tmp_pat
     result = run_training(_cfg("train.dtype=bfloat16"), tmp_path / "bf16", max_steps=3)
     log = [json.loads(l) for l in (tmp_path / "bf16" / "train_log.jsonl").read_text().splitlines()]
     assert result.steps == 3 and all(torch.isfinite(torch.tensor(r["loss"])) for r in log)
+
+
+def test_training_continues_from_a_checkpoint_of_its_own_preset(tmp_path):
+    """A later session continues train_cpu from the weights an earlier one wrote (train.init_weights), with
+    the preset's own architecture keys; a different architecture is refused by name."""
+    run_training(_cfg(), tmp_path / "first", max_steps=2)
+    weights = tmp_path / "first" / "weights.pt"
+    more = run_training(_cfg(f"train.init_weights={weights}"), tmp_path / "second", max_steps=2)
+    assert more.steps == 2
+    with pytest.raises(ConfigError, match="train.match_dim=64"):
+        run_training(_cfg(f"train.init_weights={weights}", "train.match_dim=64"), tmp_path / "third", max_steps=1)

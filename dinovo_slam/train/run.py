@@ -85,10 +85,16 @@ def build_training_net(cfg: Config):
 
     t = cfg.train
     if t.init_weights:
-        if t.match_dim is not None or t.context_dim is not None or t.vit_patch is not None:
-            raise ConfigError("train.match_dim / train.context_dim / train.vit_patch shape a network trained "
-                              f"from scratch; {t.init_weights} carries its own architecture (leave them null)")
         net = load_net(t.init_weights, "dinovo", allow_untrained=True)
+        # the checkpoint carries its architecture: the preset's from-scratch shape may name it again (train_cpu
+        # continued from its own weights), but not a different one
+        have = {"match_dim": net.net_config.match_dim, "context_dim": net.net_config.context_dim,
+                "vit_patch": net.net_config.vit_patch}
+        differ = [f"train.{k}={getattr(t, k)} (the checkpoint has {v})" for k, v in have.items()
+                  if getattr(t, k) is not None and getattr(t, k) != v]
+        if differ:
+            raise ConfigError(f"{t.init_weights} carries its own architecture: {', '.join(differ)}; leave them "
+                              "null or equal to the checkpoint's")
         log.info("starting from %s", t.init_weights)
     else:
         net = build_net("dinovo", training_architecture(t))
