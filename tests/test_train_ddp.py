@@ -128,7 +128,7 @@ def _reference(cfg, roots: list[Path], steps: int) -> dict[str, torch.Tensor]:
     from dinovo_slam.train.clips import ClipDataset
     from dinovo_slam.train.objective import clip_loss
     from dinovo_slam.train.run import PRIOR_HEAD_PREFIX, build_training_net, objective_config
-    from dinovo_slam.train.trainer import frozen_names, make_state
+    from dinovo_slam.train.trainer import autocast, frozen_names, make_state
 
     t, seed = cfg.train, cfg.runtime.seed
     seed_everything(seed, cfg.runtime.threads)  # rank 0's seed: DDP broadcasts rank 0's initial weights
@@ -142,7 +142,8 @@ def _reference(cfg, roots: list[Path], steps: int) -> dict[str, torch.Tensor]:
         grads = []
         for rank in range(NPROC):
             clip = dataset[clip_order(len(dataset), seed, step, Distributed(rank, NPROC))]
-            loss, _ = clip_loss(net, clip, step, obj, torch.Generator().manual_seed(seed * 1_000_003 + step))
+            with autocast(t.dtype, "cpu"):  # the trainer's precision (train_cpu: bfloat16)
+                loss, _ = clip_loss(net, clip, step, obj, torch.Generator().manual_seed(seed * 1_000_003 + step))
             grads.append(torch.autograd.grad(loss, [p for _, p in named], allow_unused=True))
         frozen = frozen_names(net, {PRIOR_HEAD_PREFIX: t.freeze_prior_head_steps}, step)
         for (name, p), *gs in zip(named, *grads):
