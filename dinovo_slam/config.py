@@ -71,6 +71,13 @@ class LearnedFrontendConfig(Section):
 
 
 LEARNED_KINDS = ("dinovo", "dpvo")
+
+
+def _kind_section(kind: Any) -> str:
+    """The per-kind section of `frontend` that `kind` reads."""
+    return "learned" if kind in LEARNED_KINDS else "classical"
+
+
 # keys that were in `frontend` itself before the per-kind sections (the error names where each went)
 _MOVED_FRONTEND_KEYS = {**{k: ("classical",) for k in ("lk_window", "lk_levels", "lk_fb_sigma", "lk_photo_sigma")},
                         **{k: ("learned",) for k in ("weights", "net", "motion_model", "depth_prior", "dtype")},
@@ -116,7 +123,7 @@ class FrontendConfig(Section):
     def _only_its_own_section(self) -> "FrontendConfig":
         # a key that means nothing for the chosen kind is an error, not silently ignored; a value equal to the
         # default is not a setting (an effective config's dump holds both sections and must load again)
-        other = "learned" if self.kind == "classical" else "classical"
+        other = "classical" if _kind_section(self.kind) == "learned" else "learned"
         section = getattr(self, other)
         defaults = type(section)()
         given = [k for k in section.model_fields_set if getattr(section, k) != getattr(defaults, k)]
@@ -130,7 +137,7 @@ class FrontendConfig(Section):
     @property
     def keyframe_thresh(self) -> float:
         """The chosen kind's keyframe threshold (in the pixels of its patch graph)."""
-        return (self.classical if self.kind == "classical" else self.learned).keyframe_thresh
+        return getattr(self, _kind_section(self.kind)).keyframe_thresh
 
 
 class BackendConfig(Section):
@@ -393,10 +400,6 @@ def _format_validation(exc: ValidationError) -> str:
         else:
             lines.append(f"config key '{key}': {err['msg']} (got {err.get('input')!r})")
     return "; ".join(lines)
-
-
-def _kind_section(kind: Any) -> str:
-    return "learned" if kind in LEARNED_KINDS else "classical"
 
 
 def _drop_other_kind_section(tree: dict[str, Any], overrides: list[tuple[list[str], Any]]) -> None:
