@@ -4,6 +4,8 @@
     .venv/bin/python benchmarks/learning_ladder.py generalise --weights W   # rung 2: unseen clips
     .venv/bin/python benchmarks/learning_ladder.py speed                    # training steps per hour
     .venv/bin/python benchmarks/learning_ladder.py track --weights W        # rung 3 + the paper's ablation
+    .venv/bin/python benchmarks/learning_ladder.py features --weights W     # do the matching features match?
+    .venv/bin/python benchmarks/learning_ladder.py operator --weights W     # the update operator in a run
 
 overfit: a freshly initialised network of the training preset (`-c train_cpu`: the reduced network) is
 trained on ONE clip of a synthetic drive for --steps steps; the flow error of the update operator's predicted
@@ -18,6 +20,15 @@ Ours (adaptive selector), Ours(random) (random patches), Ours(w/o depth) (every 
 inverse depth, no depth prior) and the classical frontend, each in its own process, and the preset driven by
 the ground-truth flow oracle (what its geometry reaches with every flow right): ATE (Sim(3)), % of path,
 fps. The rung asks for ATE <= 2 % of the path.
+
+features: the hit rate of the matching features (dinovo_slam/train/match_quality.py: is the true match the
+best correlation of a 13x13 window, within a pixel?) on unseen clips, for the trained network, an untrained
+one of its architecture and the raw image's 3x3 patches (a hand-made reference), against chance.
+
+operator: the learned frontend run on an unseen drive (--seeds, first one) with the ground-truth flow oracle
+beside the network: for every edge of every update, the network's flow correction against the one that would
+put the edge on its true pixel (their cosine, the network's magnitude over the true one, the error by the
+true correction's size and by frame gap, the weight/error rank correlation), and the run's ATE.
 
 speed: seconds per training step of the preset's network, the full architecture (match 128, context 384)
 against the preset's, one thread and all threads.
@@ -173,6 +184,90 @@ def cmd_track(args: argparse.Namespace) -> dict:
             "size": list(cfg.train.synthetic_size), "machine": _machine(), "summary": summary, "rows": rows}
 
 
+def cmd_features(args: argparse.Namespace) -> dict:
+    from dinovo_slam.frontend.weights import build_net, load_net
+    from dinovo_slam.train.match_quality import chance_rate, hit_rates, image_patch_features, network_features
+
+    cfg = _config(args)
+    clips = _clips(cfg, [f"{args.world}:{args.frames}:{s}" for s in args.seeds], args.clips_per_drive, 0)
+    trained = load_net(args.weights, "dinovo")
+    torch.manual_seed(args.seed)
+    untrained = build_net("dinovo", trained.net_config)
+    rates = {"trained": hit_rates(network_features(trained), clips),
+             "untrained": hit_rates(network_features(untrained), clips),
+             "image_3x3_patches": hit_rates(image_patch_features, clips)}
+    for name, r in rates.items():
+        print(name, json.dumps({f"gap {g}": round(v, 4) for g, v in r.items()}), flush=True)
+    return {"rung": "features", "weights": str(args.weights), "seeds": args.seeds, "clips": len(clips),
+            "chance": round(chance_rate(), 4), "machine": _machine(),
+            "hit_rate": {n: {str(g): round(v, 4) for g, v in r.items()} for n, r in rates.items()}}
+
+
+def cmd_operator(args: argparse.Namespace) -> dict:
+    import numpy as np
+
+    from dinovo_slam.config import DataConfig
+    from dinovo_slam.data import open_sequence
+    from dinovo_slam.evaluation import evaluate
+    from dinovo_slam.frontend import build_frontend
+    from dinovo_slam.frontend.oracle import OracleUpdate
+    from dinovo_slam.train.ladder import spearman
+    from dinovo_slam.trajectory import Trajectory
+
+    cfg = load_config(args.preset, [f"frontend.learned.weights={args.weights}", "runtime.device=cpu",
+                                    *args.run_overrides])
+    root = synthetic_sequences([f"{args.world}:{args.frames}:{args.seeds[0]}"], CACHE / "synthetic",
+                               cfg.train.synthetic_size)[0]
+    seq = open_sequence(root, DataConfig(multiple=4))
+    frames = {f.index: f for f in seq.frames()}
+    torch.manual_seed(cfg.runtime.seed)
+    fe = build_frontend(cfg.frontend, seq.intrinsics, "cpu", cfg.runtime.seed)
+    oracle = OracleUpdate(fe, frames)
+    rows: list[tuple] = []
+
+    class Probe(torch.nn.Module):  # the network's update, with the oracle's answer for the same edges noted
+        def __init__(self, real: torch.nn.Module) -> None:
+            super().__init__()
+            self.real = real
+
+        def forward(self, net, inp, corr, host, target, patch):
+            out = self.real(net, inp, corr, host, target, patch)
+            _, true, ok = oracle(net, inp, corr, host, target, patch)
+            rows.append((out[1].float().numpy(), true.numpy(), ok.numpy()[:, 0] > 0,
+                         out[2].float().mean(-1).numpy(), (target - host).abs().numpy()))
+            return out
+
+    fe.net.update = Probe(fe.net.update)
+    for k in sorted(frames):
+        fe.track(frames[k])
+    fe.finish()
+    traj = fe.trajectory_wc()
+    ids = sorted(traj)
+    m = evaluate(Trajectory(np.array(ids, float), np.stack([traj[i] for i in ids])),
+                 Trajectory(np.array(ids, float), np.stack([frames[i].pose_wc for i in ids])))
+    pred, true, ok, weight, gap = (np.concatenate([r[k] for r in rows]) for k in range(5))
+    keep = ok & (gap > 0)
+    pred, true, weight, gap = pred[keep], true[keep], weight[keep], gap[keep]
+    err, mag, pm = (np.linalg.norm(x, axis=1) for x in (pred - true, true, pred))
+    cos = (pred * true).sum(1) / np.maximum(mag * pm, 1e-9)
+    med = lambda x: round(float(np.median(x)), 3) if x.size else None  # noqa: E731
+    by_size = {f"{lo}-{hi}": {"edges": int(s.sum()), "error_median": med(err[s]), "cos_median": med(cos[s]),
+                              "magnitude_ratio_median": med(pm[s] / np.maximum(mag[s], 1e-9))}
+               for lo, hi in ((0, 0.5), (0.5, 1), (1, 2), (2, 4), (4, 8), (8, 1000))
+               for s in [(mag >= lo) & (mag < hi)]}
+    by_gap = {str(g): {"edges": int(s.sum()), "error_median": med(err[s]), "true_median": med(mag[s]),
+                       "cos_median": med(cos[s])} for g in range(1, 5) for s in [gap == g]}
+    out = {"rung": "operator", "weights": str(args.weights), "preset": args.preset, "seed": args.seeds[0],
+           "ate_percent_of_path": round(100 * m.ate_rmse_m / m.path_length_m, 3), "edges": int(keep.sum()),
+           "cos_median": med(cos), "magnitude_ratio_median": med(pm / np.maximum(mag, 1e-9)),
+           "error_median": med(err), "true_correction_median": med(mag),
+           "weight_error_spearman": round(spearman(weight, err), 4), "by_true_size": by_size, "by_gap": by_gap,
+           "machine": _machine()}
+    print(json.dumps({k: out[k] for k in ("ate_percent_of_path", "cos_median", "magnitude_ratio_median",
+                                          "error_median", "true_correction_median", "weight_error_spearman")}))
+    return out
+
+
 def cmd_speed(args: argparse.Namespace) -> dict:
     from dinovo_slam.frontend.weights import build_net
 
@@ -212,7 +307,7 @@ def cmd_speed(args: argparse.Namespace) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="rung", required=True)
-    for name in ("overfit", "generalise", "speed", "track"):
+    for name in ("overfit", "generalise", "speed", "track", "features", "operator"):
         p = sub.add_parser(name)
         p.add_argument("-c", "--config", default="train_cpu")
         p.add_argument("--set", dest="overrides", action="append", default=[])
@@ -236,6 +331,17 @@ def main() -> None:
             p.add_argument("--clips-per-drive", type=int, default=6)
         if name == "speed":
             p.add_argument("--steps", type=int, default=3)
+        if name in ("features", "operator"):
+            p.add_argument("--weights", type=Path, required=True)
+            p.add_argument("--world", default="driving_loop")
+            p.add_argument("--frames", type=int, default=150)
+            p.add_argument("--seeds", type=int, nargs="+", default=[201, 202, 203])
+        if name == "features":
+            p.add_argument("--clips-per-drive", type=int, default=6)
+        if name == "operator":
+            p.add_argument("--preset", default="cpu_tiny", help="the run preset of the learned frontend")
+            p.add_argument("--run-set", dest="run_overrides", action="append", default=[],
+                           help="an override of the run preset (KEY=VALUE)")
         if name == "track":
             p.add_argument("--weights", type=Path, required=True)
             p.add_argument("--preset", default="cpu_tiny", help="the run preset of the learned frontend")
@@ -249,7 +355,7 @@ def main() -> None:
     if args.rung != "speed":
         torch.set_num_threads(args.threads[0])
     out = {"overfit": cmd_overfit, "generalise": cmd_generalise, "speed": cmd_speed,
-           "track": cmd_track}[args.rung](args)
+           "track": cmd_track, "features": cmd_features, "operator": cmd_operator}[args.rung](args)
     path = args.json or RESULTS / f"learning_ladder_{args.rung}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2) + "\n")

@@ -258,6 +258,9 @@ class TrainConfig(Section):
     depth_weight: float = Field(0.0, ge=0.0, description="scale-invariant L1 of the inverse depth head against "
                                 "the ground truth; 0 = the paper (its depth head is Depth Anything v2's); a "
                                 "network trained from scratch needs it for the depth prior")
+    match_weight: float = Field(0.0, ge=0.0, description="cross-entropy of the matching features' correlation "
+                                "around the true correspondences; 0 = the paper (its features are DINOv2's); a "
+                                "network trained from scratch needs it for informative correlation")
     prior_weight_weight: float = Field(10.0, ge=0.0)
     freeze_prior_head_steps: int = Field(5000, ge=0)
     structure_only_steps: int = Field(1000, ge=0)
@@ -275,6 +278,9 @@ class TrainConfig(Section):
     vit_patch: int | None = Field(None, ge=2, le=32, description="ViT patch size of a network trained from "
                                   "scratch (null: the architecture's, 14); the matching features are "
                                   "upsampled from this token grid, so a smaller patch localises finer")
+    image_skip: int | None = Field(None, ge=0, le=256, description="channels of the convolutional image stem "
+                                   "added to the matching and context maps (frontend/nets/extractor.py "
+                                   "ImageStem); null: the architecture's (none); not in the paper")
     init_weights: str | None = Field(None, description="depth_anything_v2_vits.pth (backbone + depth head) or a "
                                                        "dinovo-slam checkpoint to start from")
     synthetic: list[str] = Field(default_factory=list,

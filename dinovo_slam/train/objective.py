@@ -13,6 +13,11 @@ Losses (weights 10 / 0.1 / 10 in the paper), each iteration weighted by gamma^(i
   give it), where the point is in front of the target camera and inside its image;
 - inverse depth (only with `depth_weight` > 0, not in the paper: a network trained from scratch has no
   Depth Anything head): scale-invariant L1 against the ground truth (`_depth_loss`);
+- matching (only with `match_weight` > 0, not in the paper: a network trained from scratch has no DINOv2
+  features): cross-entropy of each patch centre's correlation over a window of the target's matching map
+  around its true correspondence (`_match_loss`). Without it the tiny network's matching features stayed
+  uninformative (the true match was the best of a 13x13 window for 1.7 % of points, chance 5.3 %; raw image
+  patches 69 %: RESULTS.md, fifteenth round), so the update operator had nothing to correct from;
 - prior weight (distillation): the prior head at each patch against the posterior weights the update operator
   gives the patch's projections into its neighbouring frames (host +- 1) at the last iteration; patches with no
   such edge (zero weight) are dropped, and of the patches whose target is below 0.1, one tenth is kept as
@@ -58,6 +63,7 @@ class ObjectiveConfig:
     flow_weight: float = 0.1
     prior_weight_weight: float = 10.0
     depth_weight: float = 0.0  # the inverse depth head against the ground truth (0: the paper, see _depth_loss)
+    match_weight: float = 0.0  # the matching features against the true correspondences (0: the paper, _match_loss)
     structure_only_steps: int = 1000
 
 
@@ -230,12 +236,20 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
     loss_depth = _depth_loss(feats.idepth, depths) if cfg.depth_weight > 0 and feats.idepth is not None else None
     if loss_depth is not None:
         loss = loss + cfg.depth_weight * loss_depth
+    loss_match = None
+    if cfg.match_weight > 0:
+        ii0, jj0, kk0 = _edges(host, T, cfg.edge_radius)
+        gt0, ok0 = induced_flow(full_xy[kk0], d_gt[kk0], gt_wc[ii0], gt_wc[jj0], K)
+        ok0 &= d_gt[kk0] > 0
+        loss_match = _match_loss(fmap, xy, kk0, jj0, (gt0 + 0.5) / STRIDE - 0.5, ok0, host, generator)
+        loss = loss + cfg.match_weight * loss_match
     with torch.no_grad():
         final_flow = float(flow_losses[-1])
         pose_final = float(_pose_error(poses, gt_cw, T))
     return loss, {"pose": float(loss_pose.detach()), "flow": float(loss_flow.detach()),
                   "prior_weight": float(loss_pw.detach()),
                   "depth": float(loss_depth.detach()) if loss_depth is not None else 0.0,
+                  "match": float(loss_match.detach()) if loss_match is not None else 0.0,
                   "flow_px_last": final_flow, "pose_err_last": pose_final, "edges": float(ii.numel())}
 
 
@@ -259,6 +273,57 @@ def _depth_loss(pred: Tensor, depths: Tensor) -> Tensor:
     g_mean = (gt * v).sum(dim=(1, 2, 3), keepdim=True) / count
     err = (pred / p_mean.clamp(min=1e-6) - gt / g_mean.clamp(min=1e-6)).abs()
     return err[valid].mean()
+
+
+MATCH_RADIUS = 4  # the loss window is (2r+1)^2 map pixels, the update operator's 7x7 and a margin
+MATCH_JITTER = 2  # the window's centre is the true match moved by up to this many pixels (no fixed position)
+
+
+def _match_loss(fmap: Tensor, xy: Tensor, kk: Tensor, jj: Tensor, gt_small: Tensor, ok: Tensor, host: Tensor,
+                generator: torch.Generator | None, radius: int = MATCH_RADIUS) -> Tensor:
+    """Cross-entropy of the correlation of each edge's patch centre over a (2r+1)^2 window of its target's
+    matching map, against the true correspondence `gt_small` (1/4-resolution pixels; bilinear weights on
+    its four neighbouring pixels). The score is the correlation's own dot product, so the loss trains the
+    number the update operator reads (up to the fixed 1/sqrt(C)). Window pixels off the map are excluded; edges whose true match is off
+    the map or not `ok` are dropped."""
+    N, C, h, w = fmap.shape
+    inside = ok & (gt_small[:, 0] >= 0) & (gt_small[:, 0] <= w - 1) & (gt_small[:, 1] >= 0) & \
+        (gt_small[:, 1] <= h - 1)
+    if not bool(inside.any()):
+        return fmap.sum() * 0
+    kk, jj, g = kk[inside], jj[inside], gt_small[inside]
+    E = kk.numel()
+    jitter = torch.randint(-MATCH_JITTER, MATCH_JITTER + 1, (E, 2), generator=generator).to(g.device)
+    centre = g.floor().long() + jitter
+    d = torch.arange(-radius, radius + 1, device=g.device)
+    wx = centre[:, 0, None] + d  # (E, D)
+    wy = centre[:, 1, None] + d
+    valid = ((wy >= 0) & (wy < h))[:, :, None] & ((wx >= 0) & (wx < w))[:, None, :]  # (E, D y, D x)
+    flat = (jj[:, None, None] * h + wy.clamp(0, h - 1)[:, :, None]) * w + wx.clamp(0, w - 1)[:, None, :]
+    table = fmap.permute(0, 2, 3, 1).reshape(N * h * w, C).float()
+    src = fmap[host[kk], :, xy[kk, 1].long(), xy[kk, 0].long()].float()  # (E, C) the patch centres
+    # scaled by 1/sqrt(C) (attention's convention) so that a fresh network's scores start near unit scale
+    scores = torch.bmm(table[flat.reshape(-1)].reshape(E, -1, C), src[:, :, None])[..., 0] / C ** 0.5
+    scores = scores.masked_fill(~valid.reshape(E, -1), float("-inf"))
+    # the target: bilinear weights of the true position on its four pixels, in window coordinates
+    D = 2 * radius + 1
+    rel = g - (centre - radius).to(g.dtype)  # (E, 2) fractional position inside the window
+    target = torch.zeros(E, D * D, dtype=scores.dtype, device=g.device)
+    x0, y0 = rel[:, 0].floor(), rel[:, 1].floor()
+    fx, fy = (rel[:, 0] - x0).to(scores.dtype), (rel[:, 1] - y0).to(scores.dtype)
+    for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        cx, cy = (x0 + dx).long(), (y0 + dy).long()
+        inwin = (cx >= 0) & (cx < D) & (cy >= 0) & (cy < D)
+        idx = (cy.clamp(0, D - 1) * D + cx.clamp(0, D - 1))
+        target.scatter_add_(1, idx[:, None], (wgt * inwin.to(wgt.dtype))[:, None])
+    target = target * valid.reshape(E, -1).to(target.dtype)
+    mass = target.sum(-1)
+    keep = mass > 0.5  # the true position is (mostly) on the map and in the window
+    if not bool(keep.any()):
+        return fmap.sum() * 0
+    target = target[keep] / mass[keep, None]
+    logp = torch.log_softmax(scores[keep], dim=-1)
+    return -(target * torch.nan_to_num(logp, neginf=0.0)).sum(-1).mean()
 
 
 def _prior_weight_loss(prior_pred: Tensor | None, last: tuple[Tensor, Tensor] | None, ii: Tensor, jj: Tensor,

@@ -66,7 +66,7 @@ def objective_config(cfg: Config) -> ObjectiveConfig:
                            init_iterations=t.init_iterations,
                            iterations=t.update_steps, ba_iters=cfg.frontend.ba_iters, pose_weight=t.pose_weight,
                            flow_weight=t.flow_weight, prior_weight_weight=t.prior_weight_weight,
-                           depth_weight=t.depth_weight,
+                           depth_weight=t.depth_weight, match_weight=t.match_weight,
                            structure_only_steps=t.structure_only_steps)
 
 
@@ -76,7 +76,8 @@ def training_architecture(t: TrainConfig, channels: bool = True) -> dict[str, An
     arch: dict[str, Any] = {"backbone": t.backbone, "freeze_backbone": t.freeze_backbone}
     if channels:
         arch.update({k: v for k, v in (("match_dim", t.match_dim), ("context_dim", t.context_dim),
-                                       ("vit_patch", t.vit_patch)) if v is not None})
+                                       ("vit_patch", t.vit_patch), ("image_skip", t.image_skip))
+                     if v is not None})
     return arch
 
 
@@ -95,6 +96,11 @@ def build_training_net(cfg: Config):
         if differ:
             raise ConfigError(f"{t.init_weights} carries its own architecture: {', '.join(differ)}; leave them "
                               "null or equal to the checkpoint's")
+        if t.image_skip and not net.net_config.image_skip:
+            net = _with_image_stem(net, t.image_skip)
+        elif t.image_skip is not None and t.image_skip != net.net_config.image_skip:
+            raise ConfigError(f"{t.init_weights} has an image stem of {net.net_config.image_skip} channels; "
+                              f"train.image_skip={t.image_skip} cannot change it (leave it null)")
         log.info("starting from %s", t.init_weights)
     else:
         net = build_net("dinovo", training_architecture(t))
@@ -105,6 +111,21 @@ def build_training_net(cfg: Config):
             log.warning("training the ViT-S network from random weights; the paper starts from Depth Anything v2 "
                         "(train.init_weights=depth_anything_v2_vits.pth)")
     return net
+
+
+def _with_image_stem(net, channels: int):
+    """The checkpoint's network with an image stem added: its projections start at zero, so the network
+    computes what the checkpoint did until training moves them."""
+    from dataclasses import replace
+
+    from ..frontend.weights import build_net
+
+    grown = build_net("dinovo", replace(net.net_config, image_skip=channels).to_dict())
+    missing, unexpected = grown.load_state_dict(net.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("extractor.image_stem.") for k in missing):
+        raise ConfigError(f"cannot add an image stem: unexpected keys {unexpected[:3]}, missing {missing[:3]}")
+    log.info("added an image stem of %d channels to the checkpoint's network", channels)
+    return grown
 
 
 class _Logger:

@@ -42,6 +42,7 @@ class Encoded:
     grid: tuple[int, int]         # ViT patch grid (rows, cols)
     vit_size: tuple[int, int]     # the size the ViT saw (multiples of 14)
     out_size: tuple[int, int]     # (H/4, W/4) of the original image
+    image: Tensor | None = None   # the normalised image, kept for the image stem (ImageStem) when there is one
 
 
 def check_image_size(images: Tensor) -> tuple[int, int]:
@@ -51,6 +52,33 @@ def check_image_size(images: Tensor) -> tuple[int, int]:
     if h % FEATURE_STRIDE or w % FEATURE_STRIDE:
         raise ValueError(f"image size {h}x{w} is not a multiple of {FEATURE_STRIDE}")
     return h, w
+
+
+class ImageStem(nn.Module):
+    """Three convolutions from the normalised image to 1/4 resolution, added (through 1x1 projections that start
+    at zero, so a network it is added to starts unchanged) to the matching and context maps.
+
+    Not in the paper: its DINOv2 features come pretrained. A small ViT trained from scratch on this CPU, whose
+    tokens are 14 pixels wide, did not learn matching features that localise at 4 pixels: the true match was
+    the best correlation of a 13x13 window for 1.7 % of points (chance 5.3 %; the raw image's 3x3 patches:
+    69 %; RESULTS.md, fifteenth round). This path gives the matching map the image's own detail.
+    """
+
+    def __init__(self, channels: int, match_dim: int, context_dim: int) -> None:
+        super().__init__()
+        c = channels
+        self.convs = nn.Sequential(nn.Conv2d(3, c, 5, stride=2, padding=2), nn.ReLU(),
+                                   nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(),
+                                   nn.Conv2d(c, c, 3, padding=1), nn.ReLU())
+        self.to_match = nn.Conv2d(c, match_dim, 1)
+        self.to_context = nn.Conv2d(c, context_dim, 1)
+        for proj in (self.to_match, self.to_context):
+            nn.init.zeros_(proj.weight)
+            nn.init.zeros_(proj.bias)
+
+    def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        x = self.convs(image)
+        return self.to_match(x), self.to_context(x)
 
 
 class MultiTaskExtractor(nn.Module):
@@ -69,6 +97,7 @@ class MultiTaskExtractor(nn.Module):
         self.prior_head = FusionHead(f, 1, f // 2, DEPTH_HEAD_HIDDEN, "sigmoid")
         self.match_head = FusionHead(f, cfg.match_dim, f, f, "none")
         self.context_head = FusionHead(f, cfg.context_dim, f, f, "none")
+        self.image_stem = ImageStem(cfg.image_skip, cfg.match_dim, cfg.context_dim) if cfg.image_skip else None
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
         if self.freeze_backbone:
@@ -105,13 +134,15 @@ class MultiTaskExtractor(nn.Module):
         h, w = check_image_size(images)
         p = self.pretrained.patch_size
         vit_size = (grid_multiple(h, p), grid_multiple(w, p))
-        x = (images.to(self.mean.dtype) - self.mean) / self.std
+        image = (images.to(self.mean.dtype) - self.mean) / self.std
+        x = image
         if vit_size != (h, w):
             x = F.interpolate(x, size=vit_size, mode="bilinear", align_corners=False)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_backbone):
             feats = self.pretrained.intermediate_layers(x, self.layers)
         return Encoded([t for t, _cls in feats], (vit_size[0] // p, vit_size[1] // p), vit_size,
-                       (h // FEATURE_STRIDE, w // FEATURE_STRIDE))
+                       (h // FEATURE_STRIDE, w // FEATURE_STRIDE),
+                       image if self.image_stem is not None else None)
 
     def reassembled(self, enc: Encoded) -> list[Tensor]:
         """The four shared maps every head fuses, channels-last: that lets oneDNN / cuDNN pick their fast
@@ -120,10 +151,15 @@ class MultiTaskExtractor(nn.Module):
 
     def decode(self, enc: Encoded) -> FeatureMaps:
         layers = self.reassembled(enc)
+        fmap = self.match_head(layers, enc.out_size)
+        cmap = self.context_head(layers, enc.out_size)
+        if self.image_stem is not None and enc.image is not None:
+            stem_f, stem_c = self.image_stem(enc.image)
+            fmap, cmap = fmap + stem_f, cmap + stem_c
         # outputs go back to the default memory layout for their consumers
         return FeatureMaps(
-            fmap=self.match_head(layers, enc.out_size).contiguous(),
-            cmap=self.context_head(layers, enc.out_size).contiguous(),
+            fmap=fmap.contiguous(),
+            cmap=cmap.contiguous(),
             idepth=self.depth_head(layers, enc.out_size, enc.vit_size).contiguous(),
             prior=self.prior_head(layers, enc.out_size).contiguous(),
         )

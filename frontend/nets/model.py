@@ -42,6 +42,9 @@ class NetConfig:
     match_dim: int = 128
     context_dim: int = 384
     patch_size: int = 3
+    # channels of a small convolutional path from the image to the matching and context maps (ImageStem); 0
+    # (the paper's extractor, and every official checkpoint) = none
+    image_skip: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -63,6 +66,8 @@ class NetConfig:
         for name in ("embed_dim", "depth", "num_heads", "features", "match_dim", "context_dim", "patch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"net_config.{name}={getattr(self, name)} must be positive")
+        if self.image_skip < 0 or (self.image_skip and self.kind != "dinovo"):
+            raise ConfigError(f"net_config.image_skip={self.image_skip}: a non-negative channel count, dinovo only")
 
     @classmethod
     def preset(cls, kind: str = "dinovo", backbone: str | None = None, **overrides: Any) -> NetConfig:
