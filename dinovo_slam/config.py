@@ -261,6 +261,10 @@ class TrainConfig(Section):
     match_weight: float = Field(0.0, ge=0.0, description="cross-entropy of the matching features' correlation "
                                 "around the true correspondences; 0 = the paper (its features are DINOv2's); a "
                                 "network trained from scratch needs it for informative correlation")
+    join_pose: Literal["previous", "motion"] = Field("previous", description="where a frame joining the "
+                                                     "unrolled window starts: the previous frame's estimate "
+                                                     "(DPVO's training) or the damped constant-velocity "
+                                                     "prediction the frontend uses at run time")
     prior_weight_weight: float = Field(10.0, ge=0.0)
     freeze_prior_head_steps: int = Field(5000, ge=0)
     structure_only_steps: int = Field(1000, ge=0)

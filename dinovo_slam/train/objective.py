@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from ..frontend.ba import bundle_adjust
 from ..frontend.correlation import patch_features, pyramid, correlation
-from ..frontend.lie import se3_inv, se3_log
+from ..frontend.lie import se3_exp, se3_inv, se3_log
 from ..frontend.projective import transform_and_project, unproject_patches
 from ..frontend.selector import select_patches
 from .clips import Clip
@@ -64,7 +64,21 @@ class ObjectiveConfig:
     prior_weight_weight: float = 10.0
     depth_weight: float = 0.0  # the inverse depth head against the ground truth (0: the paper, see _depth_loss)
     match_weight: float = 0.0  # the matching features against the true correspondences (0: the paper, _match_loss)
+    # where a joining frame's pose starts: "previous" (DPVO's training: the previous frame's estimate) or
+    # "motion" (what inference does: the damped constant-velocity prediction from the last two estimates)
+    join_pose: str = "previous"
+    join_damping: float = 0.5
     structure_only_steps: int = 1000
+
+
+def _join_pose(poses_cw: Tensor, n: int, cfg: ObjectiveConfig) -> Tensor:
+    """The starting pose (world to camera) of frame n as it joins (see ObjectiveConfig.join_pose)."""
+    if cfg.join_pose == "previous" or n < 2:
+        return poses_cw[n - 1]
+    if cfg.join_pose != "motion":
+        raise ValueError(f"join_pose={cfg.join_pose!r}: expected previous or motion")
+    delta = poses_cw[n - 1] @ se3_inv(poses_cw[n - 2])
+    return se3_exp(cfg.join_damping * se3_log(delta)) @ poses_cw[n - 1]
 
 
 def _patch_grid(P: int, like: Tensor) -> Tensor:
@@ -184,8 +198,9 @@ def clip_loss(net: nn.Module, clip: Clip, step: int, cfg: ObjectiveConfig,
 
     flow_losses, pose_losses, weights_last = [], [], None
     for it in range(cfg.iterations):
-        if it >= cfg.init_iterations and n < T:  # a new frame joins, its pose starts at the previous frame's estimate
-            poses = torch.cat([poses[:n], poses[n - 1:n], poses[n + 1:]]) if not structure_only else poses
+        if it >= cfg.init_iterations and n < T:  # a new frame joins, at the previous estimate or the motion model's
+            if not structure_only:
+                poses = torch.cat([poses[:n], _join_pose(poses, n, cfg)[None], poses[n + 1:]])
             n += 1
             ni, nj, nk = _edges(host, n, cfg.edge_radius, start=n - 1)
             ii, jj, kk = torch.cat([ii, ni]), torch.cat([jj, nj]), torch.cat([kk, nk])

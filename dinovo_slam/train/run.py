@@ -66,7 +66,8 @@ def objective_config(cfg: Config) -> ObjectiveConfig:
                            init_iterations=t.init_iterations,
                            iterations=t.update_steps, ba_iters=cfg.frontend.ba_iters, pose_weight=t.pose_weight,
                            flow_weight=t.flow_weight, prior_weight_weight=t.prior_weight_weight,
-                           depth_weight=t.depth_weight, match_weight=t.match_weight,
+                           depth_weight=t.depth_weight, match_weight=t.match_weight, join_pose=t.join_pose,
+                           join_damping=cfg.frontend.motion_damping,
                            structure_only_steps=t.structure_only_steps)
 
 
