@@ -8,6 +8,9 @@ frontend:
   kind: dinovo
   patches_per_frame: 32
   selector_cell: 8
+  # three update iterations a frame (cpu: one): with the fifteenth round's network, unseen seed 201 scored
+  # 13.9 / 8.0 / 6.4 / 7.0 % of the path at 1 / 2 / 3 / 4 (benchmarks/RESULTS.md)
+  update_iters: 3
   learned:
     net: tiny
     dtype: float32

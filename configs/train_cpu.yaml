@@ -27,6 +27,12 @@ train:
   pose_weight: 0.0         # flow loss only: at 10 (the paper's) the pose loss stalled the flow error at ~2 px
                            # (benchmarks/RESULTS.md, eleventh round); the flow loss sees the estimated poses
   depth_weight: 1.0        # the tiny ViT has no Depth Anything head: without depth supervision it predicts none
+  # the tiny ViT's matching features did not match (the true match was the best correlation of a 13x13 window
+  # for 1.5 % of points, chance 5.3 %, the raw image's 3x3 patches 57 %: learning_ladder.py features, RESULTS.md
+  # fifteenth round): a matching loss on the correlation, and a convolutional image stem added to the matching
+  # and context maps (not in the paper, whose DINOv2 features come pretrained)
+  match_weight: 1.0
+  image_skip: 32
   clip_length: 7
   update_steps: 10
   init_iterations: 5       # the first 4 frames converge for 5 iterations, then 3 join, then 2 more
