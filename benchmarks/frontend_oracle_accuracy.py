@@ -22,15 +22,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from frontend_speed import RESULTS, render  # noqa: E402  (the same cached synthetic drive)
 
 
+def evaluate_trajectory(fe, frames: dict):
+    """ATE (Sim(3)) of a finished frontend's trajectory against the ground truth of the frames it tracked."""
+    from dinovo_slam.evaluation import evaluate
+    from dinovo_slam.trajectory import Trajectory
+
+    traj = fe.trajectory_wc()
+    ids = sorted(traj)
+    return evaluate(Trajectory(np.array(ids, float), np.stack([traj[i] for i in ids])),
+                    Trajectory(np.array(ids, float), np.stack([frames[i].pose_wc for i in ids])))
+
+
 def run_preset(preset: str, seq_dir: Path, overrides: list[str]) -> dict:
     import torch
 
     from dinovo_slam.config import DataConfig, load_config
     from dinovo_slam.data import open_sequence
-    from dinovo_slam.evaluation import evaluate
     from dinovo_slam.frontend import build_frontend
     from dinovo_slam.frontend.oracle import install_oracle
-    from dinovo_slam.trajectory import Trajectory
 
     cfg = load_config(preset, ["frontend.kind=dinovo", "frontend.learned.weights=random", "frontend.learned.net=tiny",
                                "runtime.device=cpu", *overrides])
@@ -44,12 +53,9 @@ def run_preset(preset: str, seq_dir: Path, overrides: list[str]) -> dict:
         fe.track(frames[k])
     stats = fe.stats()
     fe.finish()
-    traj = fe.trajectory_wc()
-    ids = sorted(traj)
-    m = evaluate(Trajectory(np.array(ids, float), np.stack([traj[i] for i in ids])),
-                 Trajectory(np.array(ids, float), np.stack([frames[i].pose_wc for i in ids])))
+    m = evaluate_trajectory(fe, frames)
     return {"preset": preset, "ate_rmse_m": m.ate_rmse_m, "path_length_m": m.path_length_m,
-            "ate_percent_of_path": 100.0 * m.ate_rmse_m / m.path_length_m, "frames": len(ids),
+            "ate_percent_of_path": 100.0 * m.ate_rmse_m / m.path_length_m, "frames": len(fe.trajectory_wc()),
             "keyframes": len(fe.keyframe_poses_wc()), "edges_per_update_mean": stats["edges_per_update_mean"],
             "patches_per_frame": cfg.frontend.patches_per_frame, "wall_s": time.perf_counter() - t0}
 

@@ -206,13 +206,13 @@ def cmd_features(args: argparse.Namespace) -> dict:
 def cmd_operator(args: argparse.Namespace) -> dict:
     import numpy as np
 
+    from frontend_oracle_accuracy import evaluate_trajectory  # this script's folder is on sys.path
+
     from dinovo_slam.config import DataConfig
     from dinovo_slam.data import open_sequence
-    from dinovo_slam.evaluation import evaluate
     from dinovo_slam.frontend import build_frontend
     from dinovo_slam.frontend.oracle import OracleUpdate
     from dinovo_slam.train.ladder import spearman
-    from dinovo_slam.trajectory import Trajectory
 
     cfg = load_config(args.preset, [f"frontend.learned.weights={args.weights}", "runtime.device=cpu",
                                     *args.run_overrides])
@@ -241,10 +241,7 @@ def cmd_operator(args: argparse.Namespace) -> dict:
     for k in sorted(frames):
         fe.track(frames[k])
     fe.finish()
-    traj = fe.trajectory_wc()
-    ids = sorted(traj)
-    m = evaluate(Trajectory(np.array(ids, float), np.stack([traj[i] for i in ids])),
-                 Trajectory(np.array(ids, float), np.stack([frames[i].pose_wc for i in ids])))
+    m = evaluate_trajectory(fe, frames)
     pred, true, ok, weight, gap = (np.concatenate([r[k] for r in rows]) for k in range(5))
     keep = ok & (gap > 0)
     pred, true, weight, gap = pred[keep], true[keep], weight[keep], gap[keep]

@@ -5,7 +5,7 @@ correspondence in a later frame follows from the ground-truth poses and depth (`
 feature map "finds" it when the dot product of the point's feature with the target map, over a
 (2r+1)^2 window centred on the true pixel, is largest within one pixel of the centre: the hit rate. Chance is
 9 / (2r+1)^2. The correlation the update operator reads is this dot product, so a hit rate near chance
-means the operator has nothing to correct from (RESULTS.md, fifteenth round: 1.7 % against 69 % for the raw
+means the operator has nothing to correct from (RESULTS.md, fifteenth round: 1.5 % against 57 % for the raw
 image's 3x3 patches).
 """
 from __future__ import annotations

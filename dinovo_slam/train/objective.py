@@ -16,8 +16,8 @@ Losses (weights 10 / 0.1 / 10 in the paper), each iteration weighted by gamma^(i
 - matching (only with `match_weight` > 0, not in the paper: a network trained from scratch has no DINOv2
   features): cross-entropy of each patch centre's correlation over a window of the target's matching map
   around its true correspondence (`_match_loss`). Without it the tiny network's matching features stayed
-  uninformative (the true match was the best of a 13x13 window for 1.7 % of points, chance 5.3 %; raw image
-  patches 69 %: RESULTS.md, fifteenth round), so the update operator had nothing to correct from;
+  uninformative (the true match was the best of a 13x13 window for 1.5 % of points, chance 5.3 %; raw image
+  patches 57 %: RESULTS.md, fifteenth round), so the update operator had nothing to correct from;
 - prior weight (distillation): the prior head at each patch against the posterior weights the update operator
   gives the patch's projections into its neighbouring frames (host +- 1) at the last iteration; patches with no
   such edge (zero weight) are dropped, and of the patches whose target is below 0.1, one tenth is kept as

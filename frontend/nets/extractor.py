@@ -60,8 +60,8 @@ class ImageStem(nn.Module):
 
     Not in the paper: its DINOv2 features come pretrained. A small ViT trained from scratch on this CPU, whose
     tokens are 14 pixels wide, did not learn matching features that localise at 4 pixels: the true match was
-    the best correlation of a 13x13 window for 1.7 % of points (chance 5.3 %; the raw image's 3x3 patches:
-    69 %; RESULTS.md, fifteenth round). This path gives the matching map the image's own detail.
+    the best correlation of a 13x13 window for 1.5 % of points (chance 5.3 %; the raw image's 3x3 patches:
+    57 %; benchmarks/learning_ladder.py features, RESULTS.md fifteenth round). This path gives the matching map the image's own detail.
     """
 
     def __init__(self, channels: int, match_dim: int, context_dim: int) -> None:
@@ -153,7 +153,7 @@ class MultiTaskExtractor(nn.Module):
         layers = self.reassembled(enc)
         fmap = self.match_head(layers, enc.out_size)
         cmap = self.context_head(layers, enc.out_size)
-        if self.image_stem is not None and enc.image is not None:
+        if self.image_stem is not None:
             stem_f, stem_c = self.image_stem(enc.image)
             fmap, cmap = fmap + stem_f, cmap + stem_c
         # outputs go back to the default memory layout for their consumers
