@@ -4,7 +4,13 @@
 # the many corrections of a long revisit (2000 lost batches on the 4,500-frame city tour).
 # The 4,500-frame tour (benchmarks/long_run.py, RESULTS.md) is measured with exactly these settings. On short
 # drives every frame in iSAM2 is more accurate (600 + 100 revisit: 0.285 m with kitti_loop, 0.758 m with this).
+# Three keyframes' batches go into one iSAM2 update, and every third keyframe is queried for classical loops:
+# the map worker's work per keyframe falls to about half (600 + 100 revisit: iSAM2 52.5 -> 16.8 s, loop
+# module 74.8 -> 38.2 s, ATE 0.791 -> 0.726 m; benchmarks/RESULTS.md, sixteenth round).
 base: kitti_loop
 backend:
   active_keyframes: 200
   landmark_prior_px: 200
+  update_every: 3
+loop:
+  retrieval_every: 3

@@ -161,6 +161,12 @@ class BackendConfig(Section):
                              "through the Sim(3) pose graph, which re-solves them from the relative poses they "
                              "retired with, but bundle adjustment no longer refines them). "
                              "0 = every keyframe stays in the optimisation")
+    update_every: int = Field(
+        1, ge=1, le=20, description="batches (one per keyframe) gathered into one iSAM2 update: an update's cost "
+                                    "is mostly re-eliminating the newest part of the Bayes tree, the same for one "
+                                    "keyframe or several (simulated 400-keyframe drive: 3 per update took 0.44x "
+                                    "the iSAM2 time of 1). The loop module sees a keyframe once it is in the "
+                                    "graph, up to N - 1 batches later")
     freeze_every: int = Field(50, ge=1, description="with active_keyframes: keyframes between two retirements "
                               "(fewer, larger retirements cost less in all: the 4,500-frame tour spent 295 s "
                               "retiring every 10, 215 s every 50)")
@@ -194,6 +200,11 @@ class LoopConfig(Section):
     min_separation: int = Field(30, ge=1)
     retrieval_score: float = Field(0.04, ge=0.0, le=1.0)
     retrieval_separation: int = Field(50, ge=1)
+    retrieval_every: int = Field(
+        1, ge=1, le=10, description="every Nth keyframe is described (ORB + words), queried and added to the "
+                                    "retrieval database: ORB, retrieval (whose cost grows with the database) "
+                                    "and verification cost ~1/N; a revisit of a few frames' length may be "
+                                    "missed, and temporal_consistency then spans N x as many keyframes")
     temporal_consistency: int = Field(3, ge=1)
     min_inliers: int = Field(30, ge=3)
     ransac_iters: int = Field(400, ge=1)

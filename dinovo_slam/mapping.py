@@ -171,6 +171,8 @@ class MapService:
         self.segment_poses: dict[int, np.ndarray] = {}  # final poses of segments before a tracking loss
         self.segment_maps: list[Estimate] = []
         self._batches = 0
+        self._since_retirement = 0  # batches since the last retirement check that retired (freeze_every)
+        self._gathered: list[FactorBatch] = []  # batches waiting for one iSAM2 update (backend.update_every)
         self._before: dict[int, np.ndarray] | None = None
         self._after: dict[int, np.ndarray] | None = None
         self._loops_in_batch = 0
@@ -204,12 +206,13 @@ class MapService:
         self.loop.observe_gray(index, gray)
 
     def add_batch(self, batch: FactorBatch, frame: int | None, applied: int) -> Correction | None:
-        """Insert a batch, then let the loop module close loops on it.
+        """Insert a batch (with the ones gathered before it: `backend.update_every`), then let the loop
+        module close loops on it.
 
         `frame`: the frame being tracked when the batch was made (None: the end), for error messages.
         `applied`: how many of this service's corrections the frontend had applied when it made the batch;
         the later ones are not in its pose guesses yet and are applied to them here.
-        Returns the correction the loop module made after this batch, if any.
+        Returns the correction the loop module made after this batch, if any (None while it is gathered).
         """
         seq = self._batches
         self._batches += 1
@@ -217,6 +220,23 @@ class MapService:
             return None
         for c in self.corrections[applied:]:
             batch = moved_batch(batch, c)
+        # no correction can happen while batches are gathered (one is only made after an update), so every
+        # gathered batch is already in the current map's frame
+        self._gathered.append(batch)
+        self._since_retirement += 1
+        if len(self._gathered) < self.cfg.backend.update_every:
+            return None
+        return self._insert_gathered(seq, frame, applied)
+
+    def flush(self) -> None:
+        """Insert the batches still gathered for the next update (backend.update_every): before the end of
+        a run's map and before a new segment. A correction it makes is kept with the map, not sent on."""
+        if self._gathered and self.backend is not None:
+            self._insert_gathered(self._batches - 1, None, len(self.corrections))
+
+    def _insert_gathered(self, seq: int, frame: int | None, applied: int) -> Correction | None:
+        batch = FactorBatch.concat(self._gathered)
+        self._gathered = []
         t0, n_records = time.perf_counter(), len(self.backend.records)
         loop_marks = {k: len(self.loop.timings.get(k, ())) for k in ("proximity", "correction", "retired_links")}
         self.backend.add(batch)
@@ -261,11 +281,12 @@ class MapService:
             rss_mb=round(current_rss_mb(), 1)))
 
     def _retire_old_keyframes(self) -> None:
-        """Every `freeze_every` batches, keyframes older than the newest `active_keyframes` leave iSAM2 with
+        """Every `freeze_every` batches (checked at each update), keyframes older than the newest `active_keyframes` leave iSAM2 with
         their landmarks (IsamBackend.retire_before): iSAM2's cost stays bounded on long drives."""
         b = self.cfg.backend
-        if b.active_keyframes <= 0 or self._batches % b.freeze_every:
+        if b.active_keyframes <= 0 or self._since_retirement < b.freeze_every:
             return
+        self._since_retirement = 0
         frames = self.backend.frame_ids()
         if len(frames) > b.active_keyframes:  # its time is in the timeline (retire_s)
             self.backend.retire_before(frames[-b.active_keyframes])
@@ -305,6 +326,7 @@ class MapService:
         its own (own gauge and scale priors); the finished segment's estimate is kept for the outputs."""
         if self.backend is None:
             return
+        self.flush()
         self.backend.flush()
         est = self.backend.estimate()
         self.segment_poses.update(est.poses_wc)
@@ -318,6 +340,7 @@ class MapService:
     def finish(self) -> float:
         """After the last batch, before the outputs: `backend.final_refine` Gauss-Newton iterations over the
         whole graph (IsamBackend.refine). Returns the seconds it took."""
+        self.flush()
         if self.backend is None or self.cfg.backend.final_refine <= 0:
             return 0.0
         t0 = time.perf_counter()
@@ -329,6 +352,7 @@ class MapService:
         """The backend's final keyframe poses, every segment (None without a backend)."""
         if self.backend is None:
             return None
+        self.flush()
         self.backend.flush()
         current = {f: self.backend.pose_wc(f) for f in self.backend.frame_ids()}
         return {**self.segment_poses, **current}
@@ -341,6 +365,7 @@ class MapService:
         """Every segment's final estimate in one (for map.ply / map.npz)."""
         if self.backend is None:
             return None
+        self.flush()
         from .map_io import merge_estimates
 
         return merge_estimates([*self.segment_maps, self.backend.estimate()])

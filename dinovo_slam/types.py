@@ -77,6 +77,20 @@ class FactorBatch:
         return int(self.host.shape[0])
 
     @staticmethod
+    def concat(batches: "list[FactorBatch]") -> "FactorBatch":
+        """One batch holding every edge and new patch of `batches` (in order); a frame's pose guess is the
+        latest batch's (the frontend's guesses improve as it goes)."""
+        if len(batches) == 1:
+            return batches[0]
+        names = ("host", "patch_ids", "target_frame", "target_xy", "weight", "new_patch_ids", "new_patch_host",
+                 "new_patch_xy", "new_patch_inv_depth", "new_patch_rgb")
+        guesses: dict[int, np.ndarray] = {}
+        for b in batches:
+            guesses.update(b.pose_guesses_wc)
+        return FactorBatch(*(np.concatenate([getattr(b, n) for b in batches]) for n in names),
+                           pose_guesses_wc=guesses)
+
+    @staticmethod
     def empty() -> "FactorBatch":
         z = np.zeros((0,), np.int64)
         return FactorBatch(z, z, z, np.zeros((0, 2)), np.zeros((0, 2)), z, z, np.zeros((0, 2)),
