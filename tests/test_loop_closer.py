@@ -341,3 +341,25 @@ def test_the_map_services_view_cannot_write() -> None:
                      "frame_scales", "pose_graph_edges", "observed_in", "hosted_by", "host_frames"}
     writes = {"add_observations", "add_pose_constraints", "remove_factors", "correct"}
     assert writes <= set(dir(MapService))
+
+
+def test_querying_every_third_keyframe_still_closes_the_revisit_and_describes_a_third() -> None:
+    """loop.retrieval_every=3 (kitti_loop_long): ORB, words and the database for every third keyframe only;
+    the 10-keyframe revisit still gives the three consistent queries a loop needs, and the loop is true."""
+    vocab = train_vocabulary([image(k) for k in range(0, 120, 8)], words=64, seed=0)
+    cfg = LoopConfig(classical=True, retrieval_separation=30, retrieval_score=0.04, temporal_consistency=3,
+                     min_inliers=30, loop_cooldown=5, retrieval_every=3)
+    detector = ClassicalDetector(cfg, INTR, vocab)
+    closer = LoopCloser(cfg, optimize_pose_graph, [detector])
+    backend = FakeBackend()
+    for k in range(N):
+        rgb = np.repeat(image(k)[:, :, None], 3, axis=2)
+        closer.observe_frame(Frame(k, 0.1 * k, rgb, INTR))
+        backend.add_frame(k)
+        closer.after_update(backend, backend)
+    assert sorted(detector.bows) == list(range(0, N, 3))  # the others were never described
+    assert not detector._pending  # nor kept
+    assert closer.loops, closer.rejected[-5:]
+    for loop in closer.loops:
+        c = loop.constraint
+        assert c.frame_j >= 120 and gt_distance(c.frame_i, c.frame_j) < 1.0, (c.frame_i, c.frame_j)
