@@ -162,13 +162,18 @@ def run():
     cfg = LoopConfig(classical=True, retrieval_separation=30, retrieval_score=0.04, temporal_consistency=3,
                      min_inliers=30, loop_cooldown=5)
     closer = LoopCloser(cfg, optimize_pose_graph, [ClassicalDetector(cfg, INTR, vocab)])
+    return closer, drive(closer)
+
+
+def drive(closer: LoopCloser) -> "FakeBackend":
+    """The N keyframes through the closer, each after its backend update, as the map service does."""
     backend = FakeBackend()
     for k in range(N):
         rgb = np.repeat(image(k)[:, :, None], 3, axis=2)
         closer.observe_frame(Frame(k, 0.1 * k, rgb, INTR))
         backend.add_frame(k)
         closer.after_update(backend, backend)
-    return closer, backend
+    return backend
 
 
 def gt_distance(i: int, j: int) -> float:
@@ -351,12 +356,7 @@ def test_querying_every_third_keyframe_still_closes_the_revisit_and_describes_a_
                      min_inliers=30, loop_cooldown=5, retrieval_every=3)
     detector = ClassicalDetector(cfg, INTR, vocab)
     closer = LoopCloser(cfg, optimize_pose_graph, [detector])
-    backend = FakeBackend()
-    for k in range(N):
-        rgb = np.repeat(image(k)[:, :, None], 3, axis=2)
-        closer.observe_frame(Frame(k, 0.1 * k, rgb, INTR))
-        backend.add_frame(k)
-        closer.after_update(backend, backend)
+    drive(closer)
     assert sorted(detector.bows) == list(range(0, N, 3))  # the others were never described
     assert not detector._pending  # nor kept
     assert closer.loops, closer.rejected[-5:]
