@@ -22,12 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from frontend_speed import RESULTS, render  # noqa: E402  (the same cached synthetic drive)
 
 
-def evaluate_trajectory(fe, frames: dict):
-    """ATE (Sim(3)) of a finished frontend's trajectory against the ground truth of the frames it tracked."""
+def evaluate_trajectory(traj: dict, frames: dict):
+    """ATE (Sim(3)) of a finished frontend's trajectory (`trajectory_wc()`: frame -> T_wc) against the ground
+    truth of the frames it tracked."""
     from dinovo_slam.evaluation import evaluate
     from dinovo_slam.trajectory import Trajectory
 
-    traj = fe.trajectory_wc()
     ids = sorted(traj)
     return evaluate(Trajectory(np.array(ids, float), np.stack([traj[i] for i in ids])),
                     Trajectory(np.array(ids, float), np.stack([frames[i].pose_wc for i in ids])))
@@ -53,9 +53,10 @@ def run_preset(preset: str, seq_dir: Path, overrides: list[str]) -> dict:
         fe.track(frames[k])
     stats = fe.stats()
     fe.finish()
-    m = evaluate_trajectory(fe, frames)
+    traj = fe.trajectory_wc()
+    m = evaluate_trajectory(traj, frames)
     return {"preset": preset, "ate_rmse_m": m.ate_rmse_m, "path_length_m": m.path_length_m,
-            "ate_percent_of_path": 100.0 * m.ate_rmse_m / m.path_length_m, "frames": len(fe.trajectory_wc()),
+            "ate_percent_of_path": 100.0 * m.ate_rmse_m / m.path_length_m, "frames": len(traj),
             "keyframes": len(fe.keyframe_poses_wc()), "edges_per_update_mean": stats["edges_per_update_mean"],
             "patches_per_frame": cfg.frontend.patches_per_frame, "wall_s": time.perf_counter() - t0}
 

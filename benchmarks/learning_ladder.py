@@ -241,7 +241,7 @@ def cmd_operator(args: argparse.Namespace) -> dict:
     for k in sorted(frames):
         fe.track(frames[k])
     fe.finish()
-    m = evaluate_trajectory(fe, frames)
+    m = evaluate_trajectory(fe.trajectory_wc(), frames)
     pred, true, ok, weight, gap = (np.concatenate([r[k] for r in rows]) for k in range(5))
     keep = ok & (gap > 0)
     pred, true, weight, gap = pred[keep], true[keep], weight[keep], gap[keep]

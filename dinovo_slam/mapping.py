@@ -171,7 +171,7 @@ class MapService:
         self.segment_poses: dict[int, np.ndarray] = {}  # final poses of segments before a tracking loss
         self.segment_maps: list[Estimate] = []
         self._batches = 0
-        self._since_retirement = 0  # batches since the last retirement check that retired (freeze_every)
+        self._since_retirement = 0  # batches since retirement was last due (freeze_every)
         self._gathered: list[FactorBatch] = []  # batches waiting for one iSAM2 update (backend.update_every)
         self._before: dict[int, np.ndarray] | None = None
         self._after: dict[int, np.ndarray] | None = None
@@ -281,8 +281,9 @@ class MapService:
             rss_mb=round(current_rss_mb(), 1)))
 
     def _retire_old_keyframes(self) -> None:
-        """Every `freeze_every` batches (checked at each update), keyframes older than the newest `active_keyframes` leave iSAM2 with
-        their landmarks (IsamBackend.retire_before): iSAM2's cost stays bounded on long drives."""
+        """Every `freeze_every` batches (checked at each update), keyframes older than the newest
+        `active_keyframes` leave iSAM2 with their landmarks (IsamBackend.retire_before): iSAM2's cost stays
+        bounded on long drives."""
         b = self.cfg.backend
         if b.active_keyframes <= 0 or self._since_retirement < b.freeze_every:
             return

@@ -4,7 +4,7 @@ Nothing here imports torch or gtsam: every module may depend on this one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Protocol
 
 import numpy as np
@@ -82,13 +82,12 @@ class FactorBatch:
         latest batch's (the frontend's guesses improve as it goes)."""
         if len(batches) == 1:
             return batches[0]
-        names = ("host", "patch_ids", "target_frame", "target_xy", "weight", "new_patch_ids", "new_patch_host",
-                 "new_patch_xy", "new_patch_inv_depth", "new_patch_rgb")
         guesses: dict[int, np.ndarray] = {}
         for b in batches:
             guesses.update(b.pose_guesses_wc)
-        return FactorBatch(*(np.concatenate([getattr(b, n) for b in batches]) for n in names),
-                           pose_guesses_wc=guesses)
+        arrays = {f.name: np.concatenate([getattr(b, f.name) for b in batches])
+                  for f in fields(FactorBatch) if f.name != "pose_guesses_wc"}
+        return FactorBatch(**arrays, pose_guesses_wc=guesses)
 
     @staticmethod
     def empty() -> "FactorBatch":

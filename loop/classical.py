@@ -89,7 +89,6 @@ class ClassicalDetector:
         self._db: np.ndarray = np.zeros((vocab.size, 0))
         self._db_mass: np.ndarray = np.zeros((0,))  # each entry's L1 norm (1, or 0 for an image without words)
         self._streak: list[list[Candidate]] = []  # the candidates of the last queries
-        self._keyframes = 0  # keyframes proposed on so far (loop.retrieval_every picks among them)
         self.rng = np.random.default_rng(seed)
 
     # --- per frame ----------------------------------------------------------------------------------
@@ -170,10 +169,10 @@ class ClassicalDetector:
 
     # --- the LoopDetector protocol ----------------------------------------------------------------------
     def propose(self, view: MapView, keyframe: int, ctx: DetectionContext) -> Iterable[Proposal]:
-        """Retrieval for every `retrieval_every`th keyframe (temporal consistency needs each query); the candidates are verified
-        lazily, best first, and only when loops are allowed: the closer stops at the first it accepts."""
-        self._keyframes += 1
-        if (self._keyframes - 1) % self.cfg.retrieval_every:  # not one of the queried keyframes: never described
+        """Retrieval for every `retrieval_every`th keyframe of the map (temporal consistency needs each query);
+        the candidates are verified lazily, best first, and only when loops are allowed: the closer stops at
+        the first it accepts."""
+        if (len(ctx.processed) - 1) % self.cfg.retrieval_every:  # not a queried keyframe: never described
             self._pending.pop(keyframe, None)
             return ()
         t0 = time.perf_counter()

@@ -1,10 +1,10 @@
-"""Batches gathered into one iSAM2 update (`backend.update_every`) and the classical detector querying every
-Nth keyframe (`loop.retrieval_every`): the map's cost per keyframe falls, its answer does not.
+"""Batches gathered into one iSAM2 update (`backend.update_every`): the map's cost per keyframe falls, its
+answer does not (every-Nth-keyframe retrieval, `loop.retrieval_every`, is tested in test_loop_closer.py).
 
 Known answers: the synthetic hand-over (backend/simulate.py) has true poses; its frontend guesses are
-perturbed, and the backend must bring their frame-to-frame motion at least halfway back to the truth whether it inserts each batch
-alone or three at a time; with three at a time it makes a third of the updates, and every batch still
-arrives (the trailing ones when the map is read at the end).
+perturbed, and the backend must bring their frame-to-frame motion at least halfway back to the truth
+whether it inserts each batch alone or three at a time; with three at a time it makes a third of the
+updates, and every batch still arrives (the trailing ones when the map is read at the end).
 """
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ FRAMES = 40
 
 @pytest.fixture(scope="module")
 def handover():
-    return simulate_handover(FRAMES, 30, 6, pixel_noise=0.3, depth_range=(3.0, 10.0), step=0.4, guess_trans_sigma=0.05,
-                             seed=3)
+    return simulate_handover(FRAMES, 30, 6, pixel_noise=0.3, depth_range=(3.0, 10.0), step=0.4,
+                             guess_trans_sigma=0.05, seed=3)
 
 
 def step_error(poses: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float:

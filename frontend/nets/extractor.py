@@ -61,7 +61,8 @@ class ImageStem(nn.Module):
     Not in the paper: its DINOv2 features come pretrained. A small ViT trained from scratch on this CPU, whose
     tokens are 14 pixels wide, did not learn matching features that localise at 4 pixels: the true match was
     the best correlation of a 13x13 window for 1.5 % of points (chance 5.3 %; the raw image's 3x3 patches:
-    57 %; benchmarks/learning_ladder.py features, RESULTS.md fifteenth round). This path gives the matching map the image's own detail.
+    57 %; benchmarks/learning_ladder.py features, RESULTS.md fifteenth round). This path gives the matching
+    map the image's own detail.
     """
 
     def __init__(self, channels: int, match_dim: int, context_dim: int) -> None:
