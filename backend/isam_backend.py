@@ -72,6 +72,7 @@ from dinovo_slam.errors import DinovoError
 from dinovo_slam.types import Estimate, FactorBatch, Intrinsics
 
 from . import factors as F
+from .rigid_fit import RigidFit, Similarity, fit_similarity
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,7 @@ ROOT_FRAMES = 20  # newest frames kept at the Bayes tree's root by retirements a
 # (relinearize_skip updates later) re-linearised most of the map in a single batch update (4,500-frame tour:
 # the 9th batch after each re-seed took 2.1 s on average, 12 s at most)
 RESEED_STEPS = 2
+RIGID_SCALE_RATIO = 1.05  # largest spread of structure scales over the region a change of world frame drops
 ANCHOR_FRAMES = 2  # oldest frames left in iSAM2 after a retirement, held at their estimate (gauge and scale)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
@@ -103,7 +105,7 @@ class BackendError(DinovoError):
 class UpdateRecord:
     """One iSAM2 update: what it was, how long `ISAM2.update` took, graph size after it."""
 
-    kind: str  # "batch" | "constraint" | "remove" | "reseed" | "refine" | "recovery"
+    kind: str  # "batch" | "constraint" | "remove" | "reseed" | "refine" | "recovery" | "regauge" | "retire"
     seconds: float
     new_factors: int
     factors: int
@@ -205,7 +207,9 @@ class IsamBackend:
         self._counts = dict(batches=0, edges_received=0, edges_inserted=0, edges_below_min_weight=0,
                             edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
                             patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0,
-                            edges_to_frozen=0, edges_to_retired=0, landmarks_frozen=0, frames_retired=0)
+                            edges_to_frozen=0, edges_to_retired=0, landmarks_frozen=0, frames_retired=0,
+                            corrections_reseeded=0, corrections_regauged=0)
+        self.correction_fits: list[dict] = []  # per correction with rigid_correction_steps: its RigidFit
 
         # ---- iSAM2 side (guarded by self._lock) ----
         self._lm_relin: float | None = None  # landmark relinearisation threshold, set by the first landmarks
@@ -407,6 +411,11 @@ class IsamBackend:
             new_poses = {int(f): F.checked_pose(T, f"reseed: pose of frame {f}") for f, T in poses_wc.items()}
             if not self._frames:
                 return []
+            if self.cfg.rigid_correction_steps > 0.0:
+                fit = self._rigid_fit(new_poses, scales)
+                if fit.within(self.cfg.rigid_correction_steps, self.cfg.rigid_correction_deg,
+                              RIGID_SCALE_RATIO):
+                    return self._regauge(fit, new_poses, scales, constraints)
             est = self._isam.calculateEstimate()
             values = gtsam.Values()
             poses: dict[int, np.ndarray] = {}
@@ -435,6 +444,9 @@ class IsamBackend:
                 cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
             self._rebuild(values, replace, kind="reseed", extra=dict(zip(cop.handles, cop.factors)))
+            self._counts["corrections_reseeded"] += 1
+            if self.cfg.rigid_correction_steps > 0.0:
+                self.correction_fits.append({**fit.as_dict(), "regauged": False})
             for _ in range(RESEED_STEPS - 1):
                 self._rebuild(self._isam.calculateEstimate(), {}, kind="reseed")
             self._initial = values
@@ -443,6 +455,65 @@ class IsamBackend:
                 if self._gauge_frame in poses:
                     self._gauge_pose = poses[self._gauge_frame]
             return list(cop.handles)
+
+    def _rigid_fit(self, new_poses: Mapping[int, np.ndarray], scales: Mapping[int, float]) -> RigidFit:
+        """How far the correction's motion of the frames in iSAM2 is from one similarity (rigid_fit.py)."""
+        old = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in self._frames}
+        fit = fit_similarity(old, new_poses, scales)
+        if fit is None:  # a single frame: the similarity that moves it explains it
+            f = next(iter(old))
+            T = new_poses.get(f, old[f]) @ np.linalg.inv(old[f])
+            k = float(scales.get(f, 1.0))
+            fit = RigidFit(Similarity(k, T[:3, :3], new_poses.get(f, old[f])[:3, 3] - k * T[:3, :3] @ old[f][:3, 3]),
+                           0.0, 0.0, 1.0)
+        return fit
+
+    def _regauge(self, fit: RigidFit, new_poses: Mapping[int, np.ndarray], scales: Mapping[int, float],
+                 constraints: Sequence[tuple]) -> list[int]:
+        """A correction that moves iSAM2's region as one similarity G (`fit`), applied as a change of world
+        frame by G^-1: the region keeps its values (no re-seed, nothing re-eliminated but what the new
+        factors touch), every retired frame takes G^-1 of its corrected pose and its structure the scale
+        left after G's, and the priors that constraints to retired frames became are re-centred. The
+        region's deformation that G does not explain (within rigid_correction_steps / _deg) is left to the
+        loop's constraint, which goes in with the re-centred priors in one iSAM2 update. Holds both locks."""
+        inv = fit.similarity.inverse()
+        s = fit.similarity.s
+        left = {r: float(scales.get(r, 1.0)) / s for r in self._retired}  # structure scale in the new frame
+        for r in list(self._retired):
+            self._retired[r] = inv.pose(new_poses.get(r, self._retired[r]))
+            if left[r] != 1.0:
+                self._scale[r] = self._scale.get(r, 1.0) * left[r]
+        for host, (ids, p_c, rgb) in list(self._frozen_by_host.items()):
+            if host in left and left[host] != 1.0:
+                self._frozen_by_host[host] = (ids, p_c * left[host], rgb)
+        # ... and the region's frames keep their structure: their scale bookkeeping stays as it is
+        replace = self._rescaled_constraints(left)
+        constraints = [(fi, fj, _scaled_translation(T, left.get(int(fi), 1.0)), sig, robust)
+                       for fi, fj, T, sig, robust in constraints]
+        with self._plan_lock:
+            op = self._plan_constraints(constraints, "rigid correction")
+            op.record = "regauge"
+            n_loop = len(op.factors)
+            old = sorted(h for h in replace if self._h_live[h] and self._h_slot[h] >= 0)
+            swapped: dict[int, tuple[int, tuple]] = {}
+            for h in old:
+                factor = replace[h]
+                keys = [int(k) for k in factor.keys()]
+                h2 = self._new_handle(op, factor, keys[0], keys[1] if len(keys) > 1 else 0)
+                swapped[h] = (h2, self._between.get(h) or self._con_priors[h])
+            self._finish_plan(op)
+            self._forget(old)  # after the new handles took their references: no variable leaves
+            for h, (h2, entry) in swapped.items():
+                (self._between if len(entry) == 5 else self._con_priors)[h2] = entry
+                self._replaced[h] = h2
+            op.remove = old
+            self._h_slot = _grow(self._h_slot, self._n_handles, -1)
+        self._retire_by_removal(op, np.asarray(old, dtype=np.int64))
+        self._counts["corrections_regauged"] += 1
+        self.correction_fits.append({**fit.as_dict(), "regauged": True, "recentred": len(old)})
+        log.info("loop correction as a change of world frame (scale %.4f; region off one similarity by %.2f "
+                 "steps, %.2f deg); %d priors re-centred", s, fit.steps, fit.deg, len(old))
+        return list(op.handles[:n_loop])
 
     def _insert_moved_landmarks(self, values: gtsam.Values, est: gtsam.Values, poses: Mapping[int, np.ndarray],
                                 scales: Mapping[int, float]) -> None:
@@ -831,6 +902,7 @@ class IsamBackend:
                 landmark_relinearize_threshold=self._lm_relin,
                 failures=len(self.failures),
                 factors_rejected=sum(len(f["handles"]) for f in self.failures),
+                correction_fits=[dict(c) for c in self.correction_fits],
             )
             return out
 

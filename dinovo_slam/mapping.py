@@ -264,7 +264,7 @@ class MapService:
                          t_retire: float, n_records: int, loop_marks: dict[str, int]) -> None:
         """One row of `timeline` per batch: where the map worker's time and memory go (benchmarks/long_run.py)."""
         recs = self.backend.records[n_records:]
-        upd = [r.seconds for r in recs if r.kind in ("batch", "constraint", "remove", "recovery")]
+        upd = [r.seconds for r in recs if r.kind in ("batch", "constraint", "remove", "recovery", "regauge")]
         new = {k: float(sum(self.loop.timings.get(k, [])[n:])) for k, n in loop_marks.items()}
         stats = self.backend.sizes()
         self.timeline.append(dict(
