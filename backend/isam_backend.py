@@ -91,7 +91,6 @@ ROOT_FRAMES = 20  # newest frames kept at the Bayes tree's root by retirements a
 # (relinearize_skip updates later) re-linearised most of the map in a single batch update (4,500-frame tour:
 # the 9th batch after each re-seed took 2.1 s on average, 12 s at most)
 RESEED_STEPS = 2
-RIGID_SCALE_RATIO = 1.05  # largest spread of structure scales over the region a change of world frame drops
 ANCHOR_FRAMES = 2  # oldest frames left in iSAM2 after a retirement, held at their estimate (gauge and scale)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
@@ -414,7 +413,7 @@ class IsamBackend:
             if self.cfg.rigid_correction_steps > 0.0:
                 fit = self._rigid_fit(new_poses, scales)
                 if fit.within(self.cfg.rigid_correction_steps, self.cfg.rigid_correction_deg,
-                              RIGID_SCALE_RATIO):
+                              self.cfg.rigid_correction_scale):
                     return self._regauge(fit, new_poses, scales, constraints)
             est = self._isam.calculateEstimate()
             values = gtsam.Values()
@@ -457,9 +456,10 @@ class IsamBackend:
             return list(cop.handles)
 
     def _rigid_fit(self, new_poses: Mapping[int, np.ndarray], scales: Mapping[int, float]) -> RigidFit:
-        """How far the correction's motion of the frames in iSAM2 is from one similarity (rigid_fit.py)."""
+        """How far the correction's motion of the frames in iSAM2 is from the similarity that moves the
+        region's oldest (anchored) frames (rigid_fit.py)."""
         old = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in self._frames}
-        fit = fit_similarity(old, new_poses, scales)
+        fit = fit_similarity(old, new_poses, scales, anchor=sorted(old)[:ANCHOR_FRAMES])
         if fit is None:  # a single frame: the similarity that moves it explains it
             f = next(iter(old))
             T = new_poses.get(f, old[f]) @ np.linalg.inv(old[f])

@@ -177,12 +177,16 @@ class BackendConfig(Section):
                           "4,500-frame tour: 245 -> 170 s in all, longest 9.8 -> 2.8 s)")
     rigid_correction_steps: float = Field(
         0.0, ge=0.0, description="a loop correction that moves the active region (the frames in iSAM2) as one "
-                                 "Sim(3) to within this many keyframe steps, rigid_correction_deg and a "
-                                 "structure scale ratio of 1.05 changes the world frame instead of re-seeding "
+                                 "Sim(3) to within this many keyframe steps, rigid_correction_deg and "
+                                 "rigid_correction_scale changes the world frame instead of re-seeding "
                                  "iSAM2: the region keeps its values, the rest of the map moves by the inverse "
                                  "similarity, and the loop's constraint pulls the remaining deformation in "
                                  "with an ordinary update (IsamBackend.reseed). 0: every correction re-seeds")
-    rigid_correction_deg: float = Field(1.0, ge=0.0, description="see rigid_correction_steps")
+    rigid_correction_deg: float = Field(1.5, ge=0.0, description="see rigid_correction_steps")
+    rigid_correction_scale: float = Field(
+        1.1, ge=1.0, description="see rigid_correction_steps: the largest ratio of one region frame's structure "
+                                 "scale (from the pose graph) to the region's mean that the change of world "
+                                 "frame may drop")
     landmark_prior_px: float | None = Field(
         None, gt=0.0, description="strength of each landmark's weak prior, as pixels of one observation "
                                   "(null: 2000, backend/factors.py); 200 keeps iSAM2 solvable after loop "

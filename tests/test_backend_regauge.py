@@ -79,6 +79,10 @@ def test_fit_similarity_recovers_a_similarity_and_measures_a_bend():
         bent[f] = _turn_about(bent[f], _rot(1, 5.0), bent[10][:3, 3])
     fit = fit_similarity(old, bent, {f: G.s for f in old})
     assert fit.steps > 0.1 and fit.deg > 1.0  # a similarity cannot explain it
+    held = fit_similarity(old, bent, {f: G.s for f in old}, anchor=[0, 1])  # the one that moves 0 and 1
+    np.testing.assert_allclose(held.similarity.R, G.R, atol=1e-12)
+    np.testing.assert_allclose(held.similarity.t, G.t, atol=1e-12)
+    assert held.deg > 4.9 and held.steps > fit.steps  # the bend is all at the newer end
     np.testing.assert_allclose(G.inverse().pose(G.pose(old[3])), old[3], atol=1e-12)
 
 
