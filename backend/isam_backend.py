@@ -209,6 +209,9 @@ class IsamBackend:
                             edges_to_frozen=0, edges_to_retired=0, landmarks_frozen=0, frames_retired=0,
                             corrections_reseeded=0, corrections_regauged=0)
         self.correction_fits: list[dict] = []  # per correction with rigid_correction_steps: its RigidFit
+        # after a change of world frame (_regauge): the poses the correction gives the frames in iSAM2, which
+        # keeps its own values until the loop's constraint has pulled them there (empty after a re-seed)
+        self.correction_targets: dict[int, np.ndarray] = {}
 
         # ---- iSAM2 side (guarded by self._lock) ----
         self._lm_relin: float | None = None  # landmark relinearisation threshold, set by the first landmarks
@@ -443,6 +446,7 @@ class IsamBackend:
                 cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
             self._rebuild(values, replace, kind="reseed", extra=dict(zip(cop.handles, cop.factors)))
+            self.correction_targets = {}
             self._counts["corrections_reseeded"] += 1
             if self.cfg.rigid_correction_steps > 0.0:
                 self.correction_fits.append({**fit.as_dict(), "regauged": False})
@@ -488,8 +492,10 @@ class IsamBackend:
                 self._frozen_by_host[host] = (ids, p_c * left[host], rgb)
         # ... and the region's frames keep their structure: their scale bookkeeping stays as it is
         replace = self._rescaled_constraints(left)
-        constraints = [(fi, fj, _scaled_translation(T, left.get(int(fi), 1.0)), sig, robust)
-                       for fi, fj, T, sig, robust in constraints]
+        # without the robust kernel: the loop's constraint is what pulls the region over the deformation the
+        # change of frame left (a few keyframe steps, tens of sigmas), where a Huber kernel pulls as L1
+        constraints = [(fi, fj, _scaled_translation(T, left.get(int(fi), 1.0)), sig, False)
+                       for fi, fj, T, sig, _ in constraints]
         with self._plan_lock:
             op = self._plan_constraints(constraints, "rigid correction")
             op.record = "regauge"
@@ -509,6 +515,10 @@ class IsamBackend:
             op.remove = old
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
         self._retire_by_removal(op, np.asarray(old, dtype=np.int64))
+        # where the correction puts the region's frames in the new world frame: iSAM2 is pulled there by the
+        # loop's constraint over the next updates, and the frontend's window goes there at once (left where
+        # it was, its next keyframes come in at the uncorrected poses)
+        self.correction_targets = {f: inv.pose(new_poses[f]) for f in self._frames if f in new_poses}
         self._counts["corrections_regauged"] += 1
         self.correction_fits.append({**fit.as_dict(), "regauged": True, "recentred": len(old)})
         log.info("loop correction as a change of world frame (scale %.4f; region off one similarity by %.2f "

@@ -71,9 +71,8 @@ def fit_similarity(old_wc: Mapping[int, np.ndarray], new_wc: Mapping[int, np.nda
     `anchor` (frames of `old_wc`): the similarity that moves these exactly instead (their rotation change and
     centre; scale: their structure scale). IsamBackend anchors the region's oldest frames, next to the
     retired map: a similarity fitted to the whole region leaves a step between the two at the boundary
-    (1-2 keyframe steps per correction on the city tour, kept by the retired map: ATE 4.07 -> 4.86 m),
-    while one held at the anchors leaves the deformation at the region's newest end, where the loop's
-    constraint acts.
+    (1-2 keyframe steps per correction on the city tour, which the retired map keeps), while one held at
+    the anchors leaves the deformation at the region's newest end, where the loop's constraint acts.
     """
     frames = sorted(old_wc)
     if len(frames) < 2:

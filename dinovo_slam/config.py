@@ -181,7 +181,10 @@ class BackendConfig(Section):
                                  "rigid_correction_scale changes the world frame instead of re-seeding "
                                  "iSAM2: the region keeps its values, the rest of the map moves by the inverse "
                                  "similarity, and the loop's constraint pulls the remaining deformation in "
-                                 "with an ordinary update (IsamBackend.reseed). 0: every correction re-seeds")
+                                 "with an ordinary update (IsamBackend.reseed). 0: every correction re-seeds. "
+                                 "Not in a preset: on the 4,500-frame city tour 3 regauged 5 of 48 "
+                                 "corrections and scored 4.57 m against 4.07 m re-seeding all "
+                                 "(benchmarks/RESULTS.md, seventeenth round)")
     rigid_correction_deg: float = Field(1.5, ge=0.0, description="see rigid_correction_steps")
     rigid_correction_scale: float = Field(
         1.1, ge=1.0, description="see rigid_correction_steps: the largest ratio of one region frame's structure "

@@ -310,7 +310,9 @@ class MapService:
         ids = list(self.backend.reseed(poses_wc, scales, constraints))
         if self._before is None:  # several corrections after one batch: from before the first to after the last
             self._before = before
-        self._after = self.backend.poses_wc(frames)
+        # a change of world frame (backend.rigid_correction_steps) leaves iSAM2's region where it was, to be
+        # pulled to the corrected poses by the loop's constraint: the frontend takes those at once
+        self._after = {**self.backend.poses_wc(frames), **self.backend.correction_targets}
         self._loops_in_batch += 1
         return ids
 
