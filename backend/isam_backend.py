@@ -193,6 +193,7 @@ class IsamBackend:
         # ---- planning side (caller's thread; what the graph will hold once queued work is done) ----
         self._p_frames: set[int] = set()
         self._p_landmarks: dict[int, int] = {}  # patch id -> host frame
+        self._p_hosted: dict[int, int] = {}  # host frame -> landmarks inserted (backend.max_landmarks_per_frame)
         self._p_pending: dict[int, _Pending] = {}
         self._p_patch_handles: dict[int, array] = {}
         self._p_key_refs: dict[int, int] = {}
@@ -207,7 +208,7 @@ class IsamBackend:
                             edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
                             patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0,
                             edges_to_frozen=0, edges_to_retired=0, landmarks_frozen=0, frames_retired=0,
-                            corrections_reseeded=0, corrections_regauged=0)
+                            corrections_reseeded=0, corrections_regauged=0, patches_capped=0)
         self.correction_fits: list[dict] = []  # per correction with rigid_correction_steps: its RigidFit
         # after a change of world frame (_regauge): the poses the correction gives the frames in iSAM2, which
         # keeps its own values until the loop's constraint has pulled them there (empty after a re-seed)
@@ -1097,6 +1098,8 @@ class IsamBackend:
                     if f in checked:
                         desc.guesses[f] = checked[f]
                 self._p_pending[pid] = desc
+        if cfg.max_landmarks_per_frame is not None and insert:
+            insert = self._cap_per_host(insert)
         old_edges = [(pid, e) for pid, es in by_patch.items() if pid in self._p_landmarks for e in es]
         if not insert and not old_edges:
             return None
@@ -1168,6 +1171,31 @@ class IsamBackend:
             self._p_patch_handles.setdefault(pid, array("q")).append(h)
             c["edges_inserted"] += 1
         return self._finish_plan(op)
+
+    def _cap_per_host(self, insert: list[tuple[int, "_Pending"]]) -> list[tuple[int, "_Pending"]]:
+        """At most `backend.max_landmarks_per_frame` landmarks per host frame: the best-observed patches (most
+        distinct target frames, then the largest summed information 1/sigma^2 of their edges; patch id breaks
+        ties, so the choice is deterministic). The rest are left out of the map for good. Every iSAM2 update,
+        re-seed and retirement costs about in proportion to the landmarks in the active region."""
+        cap = int(self.cfg.max_landmarks_per_frame)
+        by_host: dict[int, list[tuple[int, _Pending]]] = {}
+        for item in insert:
+            by_host.setdefault(item[1].host, []).append(item)
+        kept: list[tuple[int, _Pending]] = []
+        for host, items in by_host.items():
+            room = max(cap - self._p_hosted.get(host, 0), 0)
+            if len(items) > room:
+                def score(item: tuple[int, _Pending]) -> tuple[int, float, int]:
+                    pid, desc = item
+                    info = sum(float(np.mean(1.0 / np.square(s))) for _, _, s in desc.edges)
+                    return (-len({t for t, _, _ in desc.edges}), -info, pid)
+                items = sorted(items, key=score)
+                self._counts["patches_capped"] += len(items) - room
+                items = items[:room]
+            self._p_hosted[host] = self._p_hosted.get(host, 0) + len(items)
+            kept.extend(items)
+        keep = {pid for pid, _ in kept}
+        return [item for item in insert if item[0] in keep]  # insertion order as before
 
     def _frame_prior_factor(self, f: int, kind: str, poses: Mapping[int, np.ndarray]):
         T = poses[f]

@@ -190,6 +190,11 @@ class BackendConfig(Section):
         1.1, ge=1.0, description="see rigid_correction_steps: the largest ratio of one region frame's structure "
                                  "scale (from the pose graph) to the region's mean that the change of world "
                                  "frame may drop")
+    max_landmarks_per_frame: int | None = Field(
+        None, ge=1, description="landmarks a keyframe may host in iSAM2: the best-observed of its patches (most "
+                                "target frames, then the most information); the others stay out of the map. "
+                                "Every iSAM2 update, re-seed and retirement costs about in proportion to the "
+                                "landmarks in the active region. null: every patch")
     landmark_prior_px: float | None = Field(
         None, gt=0.0, description="strength of each landmark's weak prior, as pixels of one observation "
                                   "(null: 2000, backend/factors.py); 200 keeps iSAM2 solvable after loop "
