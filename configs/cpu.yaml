@@ -1,14 +1,15 @@
 # The learned frontend (DINO-VO, full ViT-S) sized for a small CPU: >= 2 frames/s at 196x616 on 2 cores is
 # the target (benchmarks/frontend_speed.py --config cpu). The update operator costs ~5 MFLOP per edge per
 # iteration, so the edge count is what this preset controls: fewer, better-spread patches (the paper's point:
-# the adaptive selector picks them), shorter patch lifetime and removal window, networks in bfloat16.
+# the adaptive selector picks them), shorter patch lifetime and removal window, networks in bfloat16 where the CPU has it.
 # Needs weights: --weights FILE (or frontend.learned.weights=random for benchmarks only).
 base: default
 frontend:
   kind: dinovo
   learned:
     net: vits14
-    dtype: bfloat16        # autocast for the networks and the correlation; bundle adjustment stays float64
+    dtype: auto            # bfloat16 autocast for the networks and the correlation where the CPU has it
+                           # natively (AVX512-BF16 / AMX; float32 elsewhere); bundle adjustment stays float64
   patches_per_frame: 32    # default 100
   selector_cell: 12        # larger cells spread the fewer patches over the image (49x154 map: 65 cells)
   patch_lifetime: 5        # default 13: edges per patch ~ 2 x lifetime

@@ -19,10 +19,11 @@ train:
               "driving_loop:300:19", "driving_loop:300:20", "city:300:21", "city:300:22"]
   synthetic_size: [320, 96]
   steps: 2500
-  # bfloat16 autocast (this CPU has AVX512-BF16): 1.38x the steps per hour of float32 beside it; at matched
-  # steps its training flow error was 3-10 % higher, its unseen-drive flow error lower (3.98 px at step 835
-  # against 4.73 / 4.60 px at 800 / 900; RESULTS.md, fourteenth round)
-  dtype: bfloat16
+  # auto: bfloat16 autocast where the CPU has it natively (an Intel Xeon with AVX512-BF16: 1.38x the steps per
+  # hour of float32; at matched steps its training flow error was 3-10 % higher, its unseen-drive flow error
+  # lower: 3.98 px at step 835 against 4.73 / 4.60 px at 800 / 900; RESULTS.md, fourteenth round), float32
+  # elsewhere (an AMD EPYC with AVX2 only emulates bfloat16: 20 s a step against 2.4 s in float32)
+  dtype: auto
   lr: 5.0e-4
   pose_weight: 0.0         # flow loss only: at 10 (the paper's) the pose loss stalled the flow error at ~2 px
                            # (benchmarks/RESULTS.md, eleventh round); the flow loss sees the estimated poses

@@ -67,7 +67,10 @@ class LearnedFrontendConfig(Section):
     motion_model: Literal["damped_linear", "static"] = "damped_linear"
     depth_prior: bool = Field(True, description="new patches start at the predicted inverse depth, rescaled as "
                               "in the paper; false: DPVO's median of the last keyframes (Ours(w/o depth))")
-    dtype: Literal["float32", "float64", "bfloat16"] = "float32"
+    dtype: Literal["float32", "float64", "bfloat16", "auto"] = Field(
+        "float32", description="the networks' precision (bundle adjustment stays float64); auto = bfloat16 "
+                               "autocast on CUDA and on a CPU with native bfloat16 (AVX512-BF16 / AMX), float32 "
+                               "elsewhere (an AVX2 CPU emulates bfloat16, several times slower)")
 
 
 LEARNED_KINDS = ("dinovo", "dpvo")
@@ -332,8 +335,9 @@ class TrainConfig(Section):
     tensorboard: bool = True
     dtype: Literal["auto", "float32", "bfloat16"] = Field(
         "auto", description="bfloat16 autocast of the networks and the correlation (bundle adjustment and "
-                            "geometry stay float64); auto = bfloat16 on CUDA, float32 on the CPU (a CPU with "
-                            "AVX512-BF16 trains the reduced network ~1.5x faster in bfloat16)")
+                            "geometry stay float64); auto = bfloat16 on CUDA and on a CPU with native bfloat16 "
+                            "(AVX512-BF16 / AMX: the reduced network trains ~1.4x faster), float32 on any "
+                            "other CPU (an AVX2 CPU emulates bfloat16: 20 s a step against 2.4 s in float32)")
 
     @model_validator(mode="after")
     def _every_frame_joins(self) -> "TrainConfig":

@@ -124,14 +124,16 @@ def test_train_command_line(tmp_path):
 
 def test_bfloat16_training_steps_on_the_cpu_run_the_networks_in_bfloat16(tmp_path):
     """train.dtype=bfloat16: the networks' products run in bfloat16 on the CPU too (the geometry stays
-    float64), the steps stay finite, and auto keeps the CPU in float32."""
+    float64), the steps stay finite, and auto keeps a CPU without native bfloat16 in float32."""
+    from dinovo_slam.hardware import cpu_has_native_bf16
     from dinovo_slam.train.trainer import autocast
 
     with autocast("bfloat16", "cpu"):
         assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16
         assert (torch.ones(2, 2, dtype=torch.float64) @ torch.ones(2, 2, dtype=torch.float64)).dtype == torch.float64
     with autocast("auto", "cpu"):
-        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+        want = torch.bfloat16 if cpu_has_native_bf16() else torch.float32
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == want
     result = run_training(_cfg("train.dtype=bfloat16"), tmp_path / "bf16", max_steps=3)
     log = [json.loads(l) for l in (tmp_path / "bf16" / "train_log.jsonl").read_text().splitlines()]
     assert result.steps == 3 and all(torch.isfinite(torch.tensor(r["loss"])) for r in log)

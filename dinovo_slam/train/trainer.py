@@ -23,6 +23,7 @@ from torch import nn
 
 from ..config import TrainConfig
 from ..errors import WeightsError
+from ..hardware import cpu_has_native_bf16
 
 log = logging.getLogger("dinovo_slam.train")
 
@@ -50,11 +51,18 @@ class Distributed:
                            int(os.environ.get("LOCAL_RANK", 0)))
 
 
+def uses_bfloat16(dtype: str, device: str) -> bool:
+    """Whether `train.dtype` means bfloat16 autocast on `device`: auto picks it on CUDA and on a CPU with
+    native bfloat16 (AVX512-BF16 / AMX), where it is faster; elsewhere the CPU emulates it (8x slower)."""
+    if dtype != "auto":
+        return dtype == "bfloat16"
+    return str(device).startswith("cuda") or cpu_has_native_bf16()
+
+
 def autocast(dtype: str, device: str):
-    """The training forward's precision context: `train.dtype` on `device` (auto: bfloat16 on CUDA only)."""
+    """The training forward's precision context: `train.dtype` on `device` (see uses_bfloat16)."""
     kind = "cuda" if str(device).startswith("cuda") else "cpu"
-    enabled = dtype == "bfloat16" or (dtype == "auto" and kind == "cuda")
-    return torch.autocast(kind, dtype=torch.bfloat16, enabled=enabled)
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=uses_bfloat16(dtype, device))
 
 
 def linear_decay(total_steps: int) -> Callable[[int], float]:
