@@ -86,11 +86,10 @@ MAX_RECOVERY_TRIES = 4  # landmarks left out of one failing batch before the who
 COMPACT_RATIO = 2.0  # a rebuild compacts iSAM2's factor list once it holds this many slots per live factor
 MAX_REBUILD_DROPS = 20  # landmarks a rebuild (re-seed, refine) may leave out before it gives up
 ROOT_FRAMES = 20  # newest frames kept at the Bayes tree's root by retirements and rebuilds (_root_params)
-# Gauss-Newton steps of a re-seed (each one batch elimination). The re-seeded values move every landmark
-# rigidly with its host, far from the optimum; after one step, iSAM2's next relinearisation check
-# (relinearize_skip updates later) re-linearised most of the map in a single batch update (4,500-frame tour:
-# the 9th batch after each re-seed took 2.1 s on average, 12 s at most)
-RESEED_STEPS = 2
+# A re-seed's Gauss-Newton steps are `backend.reseed_steps` (default 2; each one batch elimination). The
+# re-seeded values move every landmark rigidly with its host, far from the optimum; after one step, iSAM2's
+# next relinearisation check (relinearize_skip updates later) re-linearised most of the map in a single batch
+# update (4,500-frame tour: the 9th batch after each re-seed took 2.1 s on average, 12 s at most)
 ANCHOR_FRAMES = 2  # oldest frames left in iSAM2 after a retirement, held at their estimate (gauge and scale)
 _X_CHR, _L_CHR = ord("x"), ord("l")
 _SYMBOL_RE = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
@@ -451,7 +450,7 @@ class IsamBackend:
             self._counts["corrections_reseeded"] += 1
             if self.cfg.rigid_correction_steps > 0.0:
                 self.correction_fits.append({**fit.as_dict(), "regauged": False})
-            for _ in range(RESEED_STEPS - 1):
+            for _ in range(self.cfg.reseed_steps - 1):
                 self._rebuild(self._isam.calculateEstimate(), {}, kind="reseed")
             self._initial = values
             with self._plan_lock:

@@ -193,6 +193,10 @@ class BackendConfig(Section):
         1.1, ge=1.0, description="see rigid_correction_steps: the largest ratio of one region frame's structure "
                                  "scale (from the pose graph) to the region's mean that the change of world "
                                  "frame may drop")
+    reseed_steps: int = Field(
+        2, ge=1, le=5, description="Gauss-Newton steps (batch eliminations of the active region) of a loop "
+                                   "correction's re-seed: one leaves the landmarks far from their optimum, and "
+                                   "iSAM2 relinearises most of them in one later update instead")
     max_landmarks_per_frame: int | None = Field(
         None, ge=1, description="landmarks a keyframe may host in iSAM2: the best-observed of its patches (most "
                                 "target frames, then the most information); the others stay out of the map. "

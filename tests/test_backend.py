@@ -304,6 +304,19 @@ def test_reseed_moves_everything_and_keeps_factors(exact_sim, compact, monkeypat
         be.reseed({12345: np.eye(4)})
 
 
+@pytest.mark.parametrize("steps", [1, 2])
+def test_reseed_takes_as_many_batch_eliminations_as_reseed_steps(exact_sim, steps):
+    be, _ = make(exact_sim, reseed_steps=steps)
+    be.refine(5)  # converged: the re-seeded map has nowhere else to go
+    est = be.estimate()
+    shift = np.eye(4)
+    shift[:3, 3] = [0.5, 0.0, 0.0]
+    be.reseed({f: shift @ T for f, T in est.poses_wc.items()})
+    assert sum(r.kind == "reseed" for r in be.records) == steps
+    assert np.allclose(be.pose_wc(sorted(est.poses_wc)[-1]), shift @ est.poses_wc[sorted(est.poses_wc)[-1]],
+                       atol=1e-4)
+
+
 # ---------------------------------------------------------------- degenerate input
 
 
