@@ -7,10 +7,15 @@
 # Three keyframes' batches go into one iSAM2 update, and every third keyframe is queried for classical loops:
 # the map worker's work per keyframe falls to about half (600 + 100 revisit: iSAM2 52.5 -> 16.8 s, loop
 # module 74.8 -> 38.2 s, ATE 0.791 -> 0.726 m; benchmarks/RESULTS.md, sixteenth round).
+# Each keyframe hosts at most 32 landmarks in iSAM2, its best-observed patches (of ~54 it had inserted on
+# average): on the tour (AMD EPYC box) iSAM2 update p99 / max 0.65 / 1.98 -> 0.47 / 1.03 s, waits 27 -> 21 %,
+# ATE 4.57 -> 3.00 m (without loops 19.36 m either way); the map has half the points (completeness 16.7 ->
+# 8.4 %, median point error 0.93 -> 0.99 m; benchmarks/RESULTS.md, eighteenth round).
 base: kitti_loop
 backend:
   active_keyframes: 200
   landmark_prior_px: 200
   update_every: 3
+  max_landmarks_per_frame: 32
 loop:
   retrieval_every: 3
