@@ -62,7 +62,10 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
         return {}
     with open(path) as f:
         rows = list(csv.DictReader(f))
-    return {k: np.array([float(r[k]) for r in rows]) for k in (rows[0] if rows else {})}
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in (rows[0] if rows else {})}
+    if "frame" in cols and "newest_keyframe" in cols:  # the map's final flush is logged as frame -1: it
+        cols["frame"] = np.where(cols["frame"] < 0, cols["newest_keyframe"], cols["frame"])  # comes last
+    return cols
 
 
 def p99(a: np.ndarray) -> float:
