@@ -1176,6 +1176,11 @@ class IsamBackend:
         distinct target frames, then the largest summed information 1/sigma^2 of their edges; patch id breaks
         ties, so the choice is deterministic). The rest are left out of the map for good. Every iSAM2 update,
         re-seed and retirement costs about in proportion to the landmarks in the active region."""
+        def score(item: tuple[int, _Pending]) -> tuple[int, float, int]:
+            pid, desc = item
+            info = sum(float(np.mean(1.0 / np.square(s))) for _, _, s in desc.edges)
+            return (-len({t for t, _, _ in desc.edges}), -info, pid)
+
         cap = int(self.cfg.max_landmarks_per_frame)
         by_host: dict[int, list[tuple[int, _Pending]]] = {}
         for item in insert:
@@ -1184,10 +1189,6 @@ class IsamBackend:
         for host, items in by_host.items():
             room = max(cap - self._p_hosted.get(host, 0), 0)
             if len(items) > room:
-                def score(item: tuple[int, _Pending]) -> tuple[int, float, int]:
-                    pid, desc = item
-                    info = sum(float(np.mean(1.0 / np.square(s))) for _, _, s in desc.edges)
-                    return (-len({t for t, _, _ in desc.edges}), -info, pid)
                 items = sorted(items, key=score)
                 self._counts["patches_capped"] += len(items) - room
                 items = items[:room]

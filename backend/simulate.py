@@ -58,6 +58,15 @@ def perturb(T: np.ndarray, rng: np.random.Generator, rot_sigma: float, trans_sig
     return out
 
 
+def step_error(poses: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float:
+    """RMS translation error of the frame-to-frame motions of `poses` against `truth` (the guesses' noise is
+    per frame, not a drift: local motion is what the map must get right)."""
+    ids = sorted(set(poses) & set(truth))
+    rel = lambda P, a, b: np.linalg.inv(P[a]) @ P[b]  # noqa: E731
+    errs = [rel(poses, a, b)[:3, 3] - rel(truth, a, b)[:3, 3] for a, b in zip(ids, ids[1:])]
+    return float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
+
+
 def simulate_handover(num_frames: int = 10, patches_per_frame: int = 20, lifetime: int = 6, *,
                       pattern: str = "by_host", pixel_noise: float = 0.0, guess_rot_sigma: float = 0.01,
                       guess_trans_sigma: float = 0.02, exact_first: int = 2, inv_depth_noise: float = 0.1,

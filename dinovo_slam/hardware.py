@@ -27,3 +27,12 @@ def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> frozenset[str]:
 def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether bfloat16 runs natively on this CPU (AVX512-BF16 or AMX-BF16)."""
     return any(f in cpu_flags(cpuinfo) for f in NATIVE_BF16_FLAGS)
+
+
+def uses_bfloat16(dtype: str, device: str) -> bool:
+    """Whether a `dtype` setting (`train.dtype`, `frontend.learned.dtype`) means bfloat16 autocast on
+    `device`: auto picks it on CUDA and on a CPU with native bfloat16, where it is faster; elsewhere the CPU
+    emulates it (8x slower)."""
+    if dtype != "auto":
+        return dtype == "bfloat16"
+    return str(device).startswith("cuda") or cpu_has_native_bf16()

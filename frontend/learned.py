@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from dinovo_slam.config import FrontendConfig
-from dinovo_slam.hardware import cpu_has_native_bf16
+from dinovo_slam.hardware import uses_bfloat16
 from dinovo_slam.types import FactorBatch, Frame, Intrinsics
 
 from .ba import bundle_adjust
@@ -68,8 +68,7 @@ class LearnedFrontend(WindowOutputs):
         self.net = net.to(self.device).eval()
         ncfg = net.net_config
         self.P = int(ncfg.patch_size)
-        dtype = cfg.learned.dtype
-        self.amp = dtype == "bfloat16" or (dtype == "auto" and (self.device.type == "cuda" or cpu_has_native_bf16()))
+        self.amp = uses_bfloat16(cfg.learned.dtype, self.device.type)
         self.feature_dtype = torch.bfloat16 if self.amp else torch.float32
         self.K = intrinsics.scaled(1.0 / STRIDE, 1.0 / STRIDE).as_array()
         self.K_t = torch.as_tensor(self.K, dtype=BA_DTYPE, device=self.device)

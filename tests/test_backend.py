@@ -313,8 +313,8 @@ def test_reseed_takes_as_many_batch_eliminations_as_reseed_steps(exact_sim, step
     shift[:3, 3] = [0.5, 0.0, 0.0]
     be.reseed({f: shift @ T for f, T in est.poses_wc.items()})
     assert sum(r.kind == "reseed" for r in be.records) == steps
-    assert np.allclose(be.pose_wc(sorted(est.poses_wc)[-1]), shift @ est.poses_wc[sorted(est.poses_wc)[-1]],
-                       atol=1e-4)
+    newest = max(est.poses_wc)
+    assert np.allclose(be.pose_wc(newest), shift @ est.poses_wc[newest], atol=1e-4)
 
 
 # ---------------------------------------------------------------- degenerate input

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dinovo_slam.backend.simulate import simulate_handover
+from dinovo_slam.backend.simulate import simulate_handover, step_error
 from dinovo_slam.config import load_config
 from dinovo_slam.mapping import MapService
 
@@ -23,13 +23,6 @@ def handover():
     # patches of a host differ in how many frames observe them
     return simulate_handover(FRAMES, PATCHES, 6, pixel_noise=0.3, depth_range=(3.0, 10.0), step=0.6,
                              guess_trans_sigma=0.05, seed=5)
-
-
-def step_error(poses: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float:
-    ids = sorted(set(poses) & set(truth))
-    rel = lambda P, a, b: np.linalg.inv(P[a]) @ P[b]  # noqa: E731
-    errs = [rel(poses, a, b)[:3, 3] - rel(truth, a, b)[:3, 3] for a, b in zip(ids, ids[1:])]
-    return float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
 
 
 def map_of(handover, cap: int | None) -> MapService:

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dinovo_slam.hardware import cpu_flags, cpu_has_native_bf16
-from dinovo_slam.train.trainer import uses_bfloat16
+from dinovo_slam.hardware import cpu_flags, cpu_has_native_bf16, uses_bfloat16
 
 XEON = "processor\t: 0\nmodel name\t: Intel Xeon\nflags\t\t: fpu sse avx2 avx512f avx512_bf16 amx_tile\n\n" \
        "processor\t: 1\nflags\t\t: fpu\n"

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dinovo_slam.backend.simulate import simulate_handover
+from dinovo_slam.backend.simulate import simulate_handover, step_error
 from dinovo_slam.config import load_config
 from dinovo_slam.mapping import MapService
 from dinovo_slam.types import FactorBatch
@@ -23,15 +23,6 @@ FRAMES = 40
 def handover():
     return simulate_handover(FRAMES, 30, 6, pixel_noise=0.3, depth_range=(3.0, 10.0), step=0.4,
                              guess_trans_sigma=0.05, seed=3)
-
-
-def step_error(poses: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float:
-    """RMS translation error of the frame-to-frame motions (the guesses' noise is per frame, not a drift:
-    local motion is what the map must get right)."""
-    ids = sorted(set(poses) & set(truth))
-    rel = lambda P, a, b: np.linalg.inv(P[a]) @ P[b]  # noqa: E731
-    errs = [rel(poses, a, b)[:3, 3] - rel(truth, a, b)[:3, 3] for a, b in zip(ids, ids[1:])]
-    return float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
 
 
 def map_of(handover, every: int) -> MapService:

@@ -23,7 +23,7 @@ from torch import nn
 
 from ..config import TrainConfig
 from ..errors import WeightsError
-from ..hardware import cpu_has_native_bf16
+from ..hardware import uses_bfloat16
 
 log = logging.getLogger("dinovo_slam.train")
 
@@ -49,14 +49,6 @@ class Distributed:
         """torchrun sets RANK / WORLD_SIZE / LOCAL_RANK; without them this is a single process."""
         return Distributed(int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)),
                            int(os.environ.get("LOCAL_RANK", 0)))
-
-
-def uses_bfloat16(dtype: str, device: str) -> bool:
-    """Whether `train.dtype` means bfloat16 autocast on `device`: auto picks it on CUDA and on a CPU with
-    native bfloat16 (AVX512-BF16 / AMX), where it is faster; elsewhere the CPU emulates it (8x slower)."""
-    if dtype != "auto":
-        return dtype == "bfloat16"
-    return str(device).startswith("cuda") or cpu_has_native_bf16()
 
 
 def autocast(dtype: str, device: str):
