@@ -124,6 +124,16 @@ class _Pending:
 
 
 @dataclass
+class _FrozenTable:
+    """The frozen landmarks flattened: row of each patch id (-1: not frozen), host frame and point in the
+    host's camera frame per row."""
+
+    row_of: np.ndarray
+    hosts: np.ndarray
+    p_c: np.ndarray
+
+
+@dataclass
 class _Op:
     """One unit of work for the iSAM2 side, planned (indices assigned) on the caller's thread."""
 
@@ -227,6 +237,7 @@ class IsamBackend:
         # coordinates (they move with the host's pose), per host: (patch ids, points (n, 3), colours)
         self._retired: dict[int, np.ndarray] = {}
         self._frozen_host: dict[int, int] = {}  # patch id -> host frame
+        self._frozen_table: _FrozenTable | None = None  # _frozen_by_host flattened (points_w); None: stale
         self._frozen_by_host: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._anchors: dict[int, int] = {}  # frame -> handle of the prior that holds it after a retirement
         # the Sim(3) pose graph of the retired map (loop corrections): each retired frame's relative Sim(3) to
@@ -410,7 +421,7 @@ class IsamBackend:
             for f, s in scales.items():
                 if not (math.isfinite(float(s)) and float(s) > 0.0):
                     raise ValueError(f"reseed: scale of frame {f} must be a positive number, got {s}")
-            new_poses = {int(f): F.checked_pose(T, f"reseed: pose of frame {f}") for f, T in poses_wc.items()}
+            new_poses = F.checked_poses(poses_wc, "reseed: pose of frame")
             if not self._frames:
                 return []
             if self.cfg.rigid_correction_steps > 0.0:
@@ -437,6 +448,7 @@ class IsamBackend:
             for host, (ids, p_c, rgb) in list(self._frozen_by_host.items()):
                 if host in scales:
                     self._frozen_by_host[host] = (ids, p_c * float(scales[host]), rgb)
+                    self._frozen_table = None
             replace.update(self._rescaled_constraints(scales))
             # the constraints were measured on the map before this correction: their translations are in
             # frame i's units then, which the correction scaled by scales[i]
@@ -490,6 +502,7 @@ class IsamBackend:
         for host, (ids, p_c, rgb) in list(self._frozen_by_host.items()):
             if host in left and left[host] != 1.0:
                 self._frozen_by_host[host] = (ids, p_c * left[host], rgb)
+                self._frozen_table = None
         # ... and the region's frames keep their structure: their scale bookkeeping stays as it is
         replace = self._rescaled_constraints(left)
         # without the robust kernel: the loop's constraint is what pulls the region over the deformation the
@@ -659,8 +672,22 @@ class IsamBackend:
             i0, p0, c0 = self._frozen_by_host[host]
             ids, p_c, rgb = np.concatenate([i0, ids]), np.concatenate([p0, p_c]), np.concatenate([c0, rgb])
         self._frozen_by_host[host] = (ids, p_c, rgb)
+        self._frozen_table = None
         for p in ids.tolist():
             self._frozen_host[p] = host
+
+    def _frozen_lookup(self) -> _FrozenTable:
+        """Every frozen landmark in flat arrays, indexed by patch id (built again after a retirement or a
+        re-seed changed them): `points_w` then places thousands of frozen points without a loop per point."""
+        if self._frozen_table is None:
+            parts = list(self._frozen_by_host.items())
+            ids = np.concatenate([i for _, (i, _, _) in parts]) if parts else np.zeros(0, np.int64)
+            hosts = np.concatenate([np.full(len(i), h, np.int64) for h, (i, _, _) in parts]) if parts else ids
+            p_c = np.concatenate([q for _, (_, q, _) in parts]) if parts else np.zeros((0, 3))
+            row_of = np.full(int(ids.max()) + 1 if ids.size else 0, -1, dtype=np.int64)
+            row_of[ids] = np.arange(ids.size)
+            self._frozen_table = _FrozenTable(row_of, hosts, p_c)
+        return self._frozen_table
 
     def is_frozen(self, patch_ids: Iterable[int]) -> np.ndarray:
         """Per patch: whether `retire_before` took it out of the optimisation (its point is still readable)."""
@@ -814,24 +841,26 @@ class IsamBackend:
 
     def points_w(self, patch_ids: Iterable[int]) -> np.ndarray:
         """`point_w` of many patches at once, (n, 3); NaN rows for patches not in the map (pending, left
-        out). Frozen points are placed per host in one product (the loop detectors read thousands a round)."""
+        out). Frozen points are placed by their hosts' poses in one product (the loop detectors read tens of
+        thousands a round: a loop per point took 18 s of the 4,500-frame tour's proximity rounds)."""
         with self._lock:
             ids = np.asarray(list(patch_ids) if not isinstance(patch_ids, np.ndarray) else patch_ids,
                              dtype=np.int64).ravel()
             out = np.full((ids.size, 3), np.nan)
-            by_host: dict[int, list[int]] = {}
-            for k, p in enumerate(ids.tolist()):
-                host = self._frozen_host.get(p)
-                if host is not None:
-                    by_host.setdefault(host, []).append(k)
-                elif p in self._landmarks:
+            tab = self._frozen_lookup()
+            rows = np.full(ids.size, -1, dtype=np.int64)
+            known = (ids >= 0) & (ids < tab.row_of.size)
+            rows[known] = tab.row_of[ids[known]]
+            frozen = rows >= 0
+            if frozen.any():
+                r = rows[frozen]
+                hosts, which = np.unique(tab.hosts[r], return_inverse=True)
+                T = np.stack([self.pose_wc(int(h)) for h in hosts.tolist()])[which.ravel()]
+                out[frozen] = np.einsum("nij,nj->ni", T[:, :3, :3], tab.p_c[r]) + T[:, :3, 3]
+            for k in np.flatnonzero(~frozen).tolist():
+                p = int(ids[k])
+                if p in self._landmarks:
                     out[k] = self._isam.calculateEstimatePoint3(L(p))
-            for host, ks in by_host.items():
-                hid, p_c, _ = self._frozen_by_host[host]
-                order = np.argsort(hid, kind="stable")
-                at = order[np.searchsorted(hid, ids[ks], sorter=order)]
-                T = self.pose_wc(host)
-                out[ks] = p_c[at] @ T[:3, :3].T + T[:3, 3]
             return out
 
     def inv_depths(self, patch_ids: Iterable[int]) -> dict[int, float]:
@@ -1178,7 +1207,8 @@ class IsamBackend:
         re-seed and retirement costs about in proportion to the landmarks in the active region."""
         def score(item: tuple[int, _Pending]) -> tuple[int, float, int]:
             pid, desc = item
-            info = sum(float(np.mean(1.0 / np.square(s))) for _, _, s in desc.edges)
+            sig = np.array([s for _, _, s in desc.edges], dtype=np.float64).reshape(len(desc.edges), -1)
+            info = float(np.mean(1.0 / np.square(sig), axis=1).sum())  # one array operation per patch
             return (-len({t for t, _, _ in desc.edges}), -info, pid)
 
         cap = int(self.cfg.max_landmarks_per_frame)

@@ -209,14 +209,65 @@ def _chain(rel: np.ndarray, a: int, b: int) -> list[np.ndarray]:
 def _fill_chains(M_nodes: np.ndarray, nodes_at: list[int], chains: list[list[np.ndarray]], n: int) -> np.ndarray:
     """Every frame's solved Sim(3) (4x4, [[s R, t], [0, 1]]): the nodes' as solved; a frame inside a chain
     a..b is placed by the odometry from a, plus the share (k - a) / (b - a) of the discrepancy that
-    placement leaves at b (in a Sim(3) log), so the chain joins both of its solved ends."""
+    placement leaves at b (in a Sim(3) log), so the chain joins both of its solved ends. The exponentials
+    of all frames are one array operation (one gtsam call per frame took 8.7 s of the tour's corrections)."""
     out = np.zeros((n, 4, 4))
     out[nodes_at] = M_nodes
+    ks: list[int] = []
+    starts: list[np.ndarray] = []
+    shares: list[np.ndarray] = []
     for (ia, ib), Ma, Mb, chain in zip(zip(nodes_at[:-1], nodes_at[1:]), M_nodes[:-1], M_nodes[1:], chains):
         if ib - ia < 2:
             continue
         miss = gtsam.Similarity3.Logmap(to_similarity3(np.linalg.inv(Ma @ chain[-1]) @ Mb))
-        for k in range(ia + 1, ib):
-            w = (k - ia) / (ib - ia)
-            out[k] = Ma @ chain[k - ia - 1] @ from_similarity3(gtsam.Similarity3.Expmap(w * miss))
+        inner = np.arange(ia + 1, ib)
+        ks.extend(inner.tolist())
+        starts.append(Ma @ np.asarray(chain[:-1]))  # odometry placement of a+1 .. b-1
+        shares.append(((inner - ia) / (ib - ia))[:, None] * np.asarray(miss)[None, :])
+    if ks:
+        out[ks] = np.concatenate(starts) @ sim3_exp(np.concatenate(shares))
+    return out
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return K
+
+
+def sim3_exp(v: np.ndarray) -> np.ndarray:
+    """gtsam's `Similarity3.Expmap` for a stack of tangent vectors (n, 7) = (rotation, translation,
+    log-scale), as (n, 4, 4) matrices [[s R, t], [0, 1]] (from_similarity3's form): Rodrigues for R, Eade's
+    V matrix of Sim(3) for the translation, with gtsam's series near zero rotation and zero scale."""
+    v = np.asarray(v, dtype=np.float64).reshape(-1, 7)
+    w, u, lam = v[:, :3], v[:, 3:6], v[:, 6]
+    th2 = (w * w).sum(axis=1)
+    th = np.sqrt(th2)
+    rot = th2 > 1e-9
+    th2_ = np.where(rot, th2, 1.0)
+    X = np.where(rot, np.sin(th) / np.where(rot, th, 1.0), 1.0)
+    Y = np.where(rot, (1.0 - np.cos(th)) / th2_, 0.5 - th2 / 24.0)
+    Z = np.where(rot, (1.0 - X) / th2_, 1.0 / 6.0 - th2 / 120.0)
+    W = np.where(rot, (0.5 - Y) / th2_, 1.0 / 24.0 - th2 / 720.0)
+    l2, l3, e = lam * lam, lam * lam * lam, np.exp(-lam)
+    scl = l2 > 1e-9
+    lam_, l2_, l3_ = np.where(scl, lam, 1.0), np.where(scl, l2, 1.0), np.where(scl, l3, 1.0)
+    A = np.where(scl, (1.0 - e) / lam_, 1.0 - lam / 2.0 + l2 / 6.0)
+    alpha = np.where(scl, 1.0 / (1.0 + th2 / l2_), 0.0)
+    beta = np.where(scl, (e - 1.0 + lam) / l2_, 0.5 - lam / 6.0 + l2 / 24.0 - l3 / 120.0)
+    mu = np.where(scl, (1.0 - lam + 0.5 * l2 - e) / l3_, 1.0 / 6.0 - lam / 24.0 + l2 / 120.0 - l3 / 720.0)
+    gamma, upsilon = Y - lam * Z, Z - lam * W
+    B = alpha * (beta - gamma) + gamma
+    C = alpha * (mu - upsilon) + upsilon
+    K = _skew(w)
+    KK = K @ K
+    eye = np.eye(3)
+    V = A[:, None, None] * eye + B[:, None, None] * K + C[:, None, None] * KK
+    R = eye + X[:, None, None] * K + Y[:, None, None] * KK
+    s = np.exp(lam)
+    out = np.zeros((v.shape[0], 4, 4))
+    out[:, :3, :3] = s[:, None, None] * R
+    out[:, :3, 3] = s[:, None] * np.einsum("nij,nj->ni", V, u)
+    out[:, 3, 3] = 1.0
     return out

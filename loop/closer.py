@@ -62,6 +62,23 @@ def in_current_units(c: LoopConstraint, scales: dict[int, float]) -> LoopConstra
                                scale_i=c.scale_i * k_i, scale_j=c.scale_j * k_j)
 
 
+class PathLengths:
+    """Distance travelled between any two frames of a pose dict (camera centres in frame order), from one
+    cumulative sum: each query is two binary searches."""
+
+    def __init__(self, poses: dict[int, np.ndarray]) -> None:
+        self.frames = np.array(sorted(poses), dtype=np.int64)
+        centres = np.array([poses[f][:3, 3] for f in self.frames.tolist()], dtype=np.float64).reshape(-1, 3)
+        steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+        self.cumulative = np.concatenate([[0.0], np.cumsum(steps)])
+
+    def between(self, a: int, b: int) -> float:
+        """Path over the frames f with a <= f <= b (0 for fewer than two)."""
+        lo = int(np.searchsorted(self.frames, a, side="left"))
+        hi = int(np.searchsorted(self.frames, b, side="right")) - 1
+        return float(self.cumulative[hi] - self.cumulative[lo]) if hi > lo else 0.0
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
@@ -75,13 +92,16 @@ class AcceptedLoop:
     factor_ids: list[int] = field(default_factory=list)
     removed: bool = False
     corrected: bool = True  # False: it agreed with the map and went in as a constraint, without a pose graph
+    # how far the map was from the loop when it was judged: keyframe steps, degrees, the loop's scale and
+    # whether frame i had retired (what `_agrees` tests; a corrected loop failed one of them)
+    disagreement: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self, metres_per_unit: float | None = None) -> dict[str, Any]:
         c = self.constraint
         out = dict(frame_i=c.frame_i, frame_j=c.frame_j, inliers=c.inliers, source=c.source,
                    score=round(self.score, 4), scale=round(float(c.scale), 5),
                    correction_map_units=round(self.correction_map, 4), correction_deg=round(self.correction_deg, 3),
-                   corrected=self.corrected, removed=self.removed)
+                   corrected=self.corrected, removed=self.removed, **self.disagreement)
         if metres_per_unit is not None:  # known with ground truth (the Sim(3) alignment's scale)
             out["correction_m"] = round(self.correction_map * metres_per_unit, 4)
         return out
@@ -210,8 +230,10 @@ class LoopCloser:
             self.rejected.append(dict(frame_i=c.frame_i, frame_j=c.frame_j, reason=why, inliers=c.inliers))
             return False
         t0 = time.perf_counter()
-        if self._agrees(view, c):
+        measure = self._measure(view, c)
+        if self._agrees(view, c, measure):
             self._accept(view, writer, c, score)
+            self.loops[-1].disagreement = measure
             self.timings["agreeing_loop"].append(time.perf_counter() - t0)
             det.accepted(proposal, self.loops[-1].factor_ids)
             self._since_loop = 1  # the cooldown runs, but no proximity round at once: nothing moved
@@ -221,14 +243,14 @@ class LoopCloser:
         if not ok:  # it conflicted with the kept loops: the next keyframes' candidates would too, each paying a
             self._since_loop = 1  # pose graph (tour: 224 such rejections); the cooldown applies
             return False
+        self.loops[-1].disagreement = measure
         det.accepted(proposal, self.loops[-1].factor_ids)
         self._since_loop = 0
         return True
 
-    def _path_between(self, poses: dict[int, np.ndarray], a: int, b: int) -> float:
-        fs = [f for f in sorted(poses) if a <= f <= b]
-        c = np.array([poses[f][:3, 3] for f in fs])
-        return float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()) if len(c) > 1 else 0.0
+    @staticmethod
+    def _path_between(poses: dict[int, np.ndarray], a: int, b: int) -> float:
+        return PathLengths(poses).between(a, b)
 
     def _disagreement(self, T_i: np.ndarray, T_j: np.ndarray, c: LoopConstraint) -> tuple[float, float]:
         """Translation (map units, in frame i) and rotation (deg) between the estimate and the constraint."""
@@ -254,21 +276,31 @@ class LoopCloser:
             return f"rotation disagreement {dr:.1f} deg > {max_r:.1f} deg"
         return ""
 
-    def _agrees(self, view: MapView, c: LoopConstraint) -> bool:
-        """Whether the map already agrees with the loop to within `loop.correct_min_steps` keyframe steps
-        (the median distance between consecutive keyframes from frame i to frame j: scale-free, unlike map
-        units), `loop.correct_min_deg` degrees and a Sim(3) scale within `loop.correct_min_scale`. Such a
+    def _measure(self, view: MapView, c: LoopConstraint) -> dict[str, Any]:
+        """How far the map is from the loop: translation in keyframe steps (the median distance between
+        consecutive keyframes from frame i to frame j: scale-free, unlike map units), rotation in degrees,
+        the loop's Sim(3) scale and whether frame i has left iSAM2."""
+        poses = view.poses_wc([f for f in view.frame_ids() if c.frame_i <= f <= c.frame_j])
+        dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
+        step = self._keyframe_step(poses)
+        return dict(disagreement_steps=round(dt / step, 3) if step > 0 else float("inf"),
+                    disagreement_deg=round(dr, 3), frame_i_retired=bool(view.is_retired(c.frame_i)))
+
+    def _agrees(self, view: MapView, c: LoopConstraint, measure: dict[str, Any] | None = None) -> bool:
+        """Whether the map already agrees with the loop to within `loop.correct_min_steps` keyframe steps,
+        `loop.correct_min_deg` degrees and a Sim(3) scale within `loop.correct_min_scale` (`_measure`). Such a
         loop needs no pose graph and no re-seed of the whole map: its constraint in iSAM2 (a prior on the
         new frame where the old one is retired) absorbs it. A revisit closes a loop every few keyframes,
         and after the first correction most agree."""
         if self.cfg.correct_min_steps <= 0 or not any(l.corrected and not l.removed for l in self.loops):
             return False  # the map's first loop always corrects it: a drive's drift can be within the bounds
-        if not view.is_retired(c.frame_i):  # in iSAM2 both ends are refined, and a re-seed also applies
-            return False  # the loop's scale (150-frame drive: 0.79 m against 0.10 m without loops, if not)
+        m = measure or self._measure(view, c)
+        if not m["frame_i_retired"]:  # in iSAM2 both ends are refined, and a re-seed also applies the loop's
+            return False  # scale (150-frame drive: 0.79 m against 0.10 m without loops, if not)
         if c.measures_scale and abs(math.log(c.scale)) > math.log(self.cfg.correct_min_scale):
             return False
-        poses = view.poses_wc([f for f in view.frame_ids() if c.frame_i <= f <= c.frame_j])
-        return self._agrees_in(poses, c)
+        return (m["disagreement_steps"] <= self.cfg.correct_min_steps
+                and m["disagreement_deg"] <= self.cfg.correct_min_deg)
 
     def _agrees_in(self, poses: dict[int, np.ndarray], c: LoopConstraint) -> bool:
         dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
@@ -411,9 +443,10 @@ class LoopCloser:
             return
         frames = view.frame_ids()
         poses = view.poses_wc(frames)
+        paths = PathLengths(poses)  # once: a loop over every frame per kept loop took 39 s of the tour
         for l, c in zip(live, self._kept(view, live)):
             dt, dr = self._disagreement(poses[c.frame_i], poses[c.frame_j], c)
-            max_t, max_r = self._allowed(self._path_between(poses, c.frame_i, c.frame_j))
+            max_t, max_r = self._allowed(paths.between(c.frame_i, c.frame_j))
             if dt > INCONSISTENT_FACTOR * max_t or dr > INCONSISTENT_FACTOR * max_r:
                 self._remove(writer, l, f"contradicts the map ({dt:.2f}, {dr:.1f} deg)")
 

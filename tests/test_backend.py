@@ -463,3 +463,26 @@ def test_host_edges_invalid_patches_and_timings():
     assert rec.kind == "batch" and rec.seconds > 0 and rec.new_factors == len(idx) == rec.factors
     assert rec.landmarks == n_patches and rec.frames == len(be.frame_ids())
     assert be.update_times == [rec.seconds] and st["update_ms_max"] == pytest.approx(rec.seconds * 1e3)
+
+
+def test_checked_poses_are_checked_pose_for_every_frame_and_name_the_bad_one() -> None:
+    """The batched pose check of a re-seed (every keyframe of a long map) gives what the one-by-one check
+    gives, and its error names the first frame that is not a rigid transform."""
+    rng = np.random.default_rng(2)
+    poses = {}
+    for f in range(0, 60, 3):
+        T = np.eye(4)
+        T[:3, :3] = gtsam.Rot3.Expmap(rng.normal(size=3)).matrix() + rng.normal(size=(3, 3)) * 1e-9
+        T[:3, 3] = rng.normal(size=3)
+        poses[f] = T
+    got = F.checked_poses(poses, "pose of frame")
+    assert list(got) == list(poses)
+    for f, T in poses.items():
+        np.testing.assert_array_equal(got[f], F.checked_pose(T, "x"))
+    bad = dict(poses)
+    bad[27] = poses[27] * 1.5
+    with pytest.raises(ValueError, match="pose of frame 27: the pose matrix is not a rigid transform"):
+        F.checked_poses(bad, "pose of frame")
+    bad[27] = np.full((4, 4), np.nan)
+    with pytest.raises(ValueError, match="pose of frame 27: expected a finite 4x4"):
+        F.checked_poses(bad, "pose of frame")

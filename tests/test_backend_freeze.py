@@ -189,6 +189,15 @@ def test_points_w_reads_frozen_and_optimised_points_like_point_w(long_sim):
     got = be.points_w(pick)
     np.testing.assert_allclose(got[:-1], np.array([be.point_w(p) for p in pick[:-1]]), atol=1e-12)
     assert np.isnan(got[-1]).all()  # not in the map
+    # a re-seed that moves and rescales retired hosts: the flat table of frozen points is rebuilt
+    frames = be.frame_ids()
+    moved = {f: be.pose_wc(f) @ np.diag([1.0, 1.0, 1.0, 1.0]) for f in frames}
+    for f in frames[:10]:
+        moved[f][:3, 3] += [0.5, 0.0, 0.2]
+    be.reseed(moved, {f: 1.3 for f in frames[:10]})
+    again = be.points_w(pick)
+    np.testing.assert_allclose(again[:-1], np.array([be.point_w(p) for p in pick[:-1]]), atol=1e-12)
+    assert np.abs(again[:-1] - got[:-1]).max() > 0.1  # it did move them
 
 
 def test_a_loop_factor_can_be_removed_after_its_frames_retire(long_sim):

@@ -16,7 +16,7 @@ import pytest
 from dinovo_slam.backend.pose_graph import optimize_pose_graph
 from dinovo_slam.config import LoopConfig
 from dinovo_slam.loop.classical import ClassicalDetector
-from dinovo_slam.loop.closer import LoopCloser
+from dinovo_slam.loop.closer import LoopCloser, PathLengths
 from dinovo_slam.loop.vocabulary import train_vocabulary
 from dinovo_slam.map_io import ObservationLog
 from dinovo_slam.types import Estimate, FactorBatch, Frame, Intrinsics
@@ -363,3 +363,21 @@ def test_querying_every_third_keyframe_still_closes_the_revisit_and_describes_a_
     for loop in closer.loops:
         c = loop.constraint
         assert c.frame_j >= 120 and gt_distance(c.frame_i, c.frame_j) < 1.0, (c.frame_i, c.frame_j)
+
+
+def test_path_lengths_sum_the_steps_between_two_frames() -> None:
+    """PathLengths (one cumulative sum, read by every kept-loop check) against the sum of the steps over the
+    frames a..b, for ends that are keyframes and ends that fall between them."""
+    rng = np.random.default_rng(5)
+    frames = np.sort(rng.choice(500, 120, replace=False))
+    poses = {}
+    for f in frames.tolist():
+        T = np.eye(4)
+        T[:3, 3] = rng.normal(size=3) * 3.0
+        poses[f] = T
+    paths = PathLengths(poses)
+    for a, b in [(int(frames[0]), int(frames[-1])), (3, 250), (frames[10], frames[11]), (100, 101), (400, 10)]:
+        inside = [f for f in frames.tolist() if a <= f <= b]
+        c = np.array([poses[f][:3, 3] for f in inside]).reshape(-1, 3)
+        want = float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()) if len(c) > 1 else 0.0
+        assert paths.between(a, b) == pytest.approx(want, rel=1e-12, abs=1e-12)

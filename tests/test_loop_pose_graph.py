@@ -1,10 +1,11 @@
 """The Sim(3) pose graph closing a synthetic loop with known rotation and scale drift."""
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 import pytest
 
-from dinovo_slam.backend.pose_graph import (PoseGraphSigmas, from_similarity3, optimize_pose_graph,
+from dinovo_slam.backend.pose_graph import (PoseGraphSigmas, from_similarity3, optimize_pose_graph, sim3_exp,
                                             to_similarity3)
 from dinovo_slam.types import LoopConstraint
 
@@ -118,3 +119,16 @@ def test_a_long_graph_solved_over_chains_matches_the_full_solution(monkeypatch) 
     s_full = np.array([full.scales[k] for k in range(n)])
     assert np.abs(np.log(s_red / s_full)).max() < 0.05 * np.abs(np.log(s_full)).max()
     assert len(reduced.loop_residuals) == 2
+
+
+def test_the_batched_sim3_exponential_is_gtsams() -> None:
+    """sim3_exp (one array operation for every frame inside the chains) against Similarity3.Expmap, over
+    both of gtsam's branches: tiny rotations and scales take its series."""
+    rng = np.random.default_rng(3)
+    for size in (1e-7, 1e-3, 0.1, 1.0):
+        v = rng.normal(size=(60, 7)) * size
+        v[::3, 6] = 0.0  # no scale change
+        v[::4, :3] = 0.0  # no rotation
+        got = sim3_exp(v)
+        want = np.stack([from_similarity3(gtsam.Similarity3.Expmap(x)) for x in v])
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
