@@ -61,6 +61,7 @@ class PoseGraphResult:
     error_after: float
     iterations: int
     loop_residuals: list[float] = field(default_factory=list)  # whitened norm of each loop edge after solving
+    nodes: int = 0  # variables solved for (the reduced graph's nodes; every frame of a small graph)
 
 
 def to_similarity3(M: np.ndarray) -> gtsam.Similarity3:
@@ -181,7 +182,7 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
         err = fac.measured().localCoordinates(Si.between(Sj))
         residuals.append(float(np.linalg.norm(white[c.measures_scale].whiten(err))))
     return PoseGraphResult(poses, scales, float(before), float(graph.error(result)), int(opt.iterations()),
-                           residuals)
+                           residuals, len(node_frames))
 
 
 def _nodes(frames: list[int], touched: Sequence[tuple[int, int]]) -> list[int]:

@@ -30,7 +30,13 @@ from dinovo_slam.evaluation import evaluate  # noqa: E402
 from dinovo_slam.trajectory import Trajectory, read_kitti  # noqa: E402
 
 TRUE_LOOP_M = 15.0  # a loop is true in ground truth when its cameras are this close ...
-TRUE_LOOP_DEG = 45.0  # ... and look this much alike (a same-place revisit, as a detector should find it)
+TRUE_LOOP_DEG = 45.0  # ... and, for a loop that measured no pose, look this much alike (same-place revisit)
+# A loop that measured a relative pose (classical) is judged by its rotation: true when its cameras are within
+# TRUE_LOOP_M and its measured rotation is within MEASURE_MAX_DEG of ground truth's relative rotation (an
+# intersection seen from two streets shares the view at 45-60 degrees: the angle alone would call such a loop
+# false when it measured the right pose). Its translation error is listed, not judged: a Sim(3) between two
+# local maps couples it to their scales (tour: median 1.8 m for cameras a median 0.7 m apart).
+MEASURE_MAX_DEG = 5.0
 
 
 def render(frames: int, seed: int, size: str, work: Path) -> Path:
@@ -105,19 +111,33 @@ def at_marks(frames: dict, batches: dict, marks: list[int]) -> list[dict]:
     return out
 
 
-def judge_loops(loops: list[dict], gt: Trajectory) -> list[dict]:
-    """Each accepted loop (classical and proximity) against ground truth: camera distance and angle."""
+def judge_loops(loops: list[dict], gt: Trajectory, metres_per_unit: float | None = None) -> list[dict]:
+    """Each accepted loop (classical and proximity) against ground truth: camera distance and angle, and for a
+    loop that measured a relative pose (`rotation`, `translation` in metrics.json), that pose's error against
+    ground truth's (translation in metres by `metres_per_unit`, the run's Sim(3) alignment scale)."""
     out = []
     for l in loops:  # frame ids are the rows of the ground truth (one pose per input frame)
         if l.get("removed"):
             continue
         Ti, Tj = gt.poses[int(l["frame_i"])], gt.poses[int(l["frame_j"])]
         dist = float(np.linalg.norm(Ti[:3, 3] - Tj[:3, 3]))
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(Ti[:3, :3].T @ Tj[:3, :3]) - 1) / 2, -1, 1))))
-        out.append(dict(frame_i=int(l["frame_i"]), frame_j=int(l["frame_j"]), source=l.get("source"),
-                        gt_distance_m=round(dist, 2), gt_angle_deg=round(ang, 1),
-                        true=bool(dist < TRUE_LOOP_M and ang < TRUE_LOOP_DEG)))
+        ang = _angle_deg(Ti[:3, :3].T @ Tj[:3, :3])
+        row = dict(frame_i=int(l["frame_i"]), frame_j=int(l["frame_j"]), source=l.get("source"),
+                   gt_distance_m=round(dist, 2), gt_angle_deg=round(ang, 1))
+        if "rotation" in l and "translation" in l and metres_per_unit:
+            rel = np.linalg.inv(Ti) @ Tj
+            rot_err = _angle_deg(np.asarray(l["rotation"], float).T @ rel[:3, :3])
+            t_err = float(np.linalg.norm(np.asarray(l["translation"], float) * metres_per_unit - rel[:3, 3]))
+            row.update(rotation_error_deg=round(rot_err, 2), translation_error_m=round(t_err, 2))
+            row["true"] = bool(dist < TRUE_LOOP_M and rot_err <= MEASURE_MAX_DEG)
+        else:
+            row["true"] = bool(dist < TRUE_LOOP_M and ang < TRUE_LOOP_DEG)
+        out.append(row)
     return out
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
 def plot(frames: dict, batches: dict, path: Path, title: str) -> None:
@@ -180,7 +200,7 @@ def main() -> None:
                   path_length_m=round(ev.path_length_m, 1), ate_rmse_m=round(ev.ate_rmse_m, 3),
                   ate_percent=round(ev.ate_percent_of_path, 3), fps=round(metrics["fps"], 2),
                   wall_s=round(metrics["wall_s"], 1), marks=at_marks(frames, batches, args.marks),
-                  loops=judge_loops(metrics.get("loop_closures", []), gt),
+                  loops=judge_loops(metrics.get("loop_closures", []), gt, metrics.get("sim3_scale")),
                   map_accuracy=metrics.get("map_accuracy"), run_dir=str(rd))
     result["false_loops"] = sum(not l["true"] for l in result["loops"])
     if not args.no_loop_baseline:

@@ -236,6 +236,12 @@ class LoopConfig(Section):
     min_inliers: int = Field(30, ge=3)
     ransac_iters: int = Field(400, ge=1)
     ransac_thresh: float = Field(0.1, gt=0.0)
+    pnp_refine: bool = Field(
+        True, description="a classical loop's rotation and translation from PnP (the old frame's map points at "
+                          "their pixels in the new frame, from the Sim(3) RANSAC's inliers), its scale the median "
+                          "ratio of the points' distances from the new camera in the two maps; false: all three "
+                          "from the 3-D-3-D Sim(3) fit, which moves the translation with both maps' depth errors "
+                          "(4,500-frame tour: median 1.8 m off for cameras a median 0.7 m apart)")
     vocabulary: str | None = Field(None, description="ORB vocabulary (.npz from `dinovo vocab`); null = shipped")
     loop_cooldown: int = Field(5, ge=0, description="keyframes after a classical loop before the next")
     max_drift_fraction: float = Field(

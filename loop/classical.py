@@ -5,7 +5,11 @@ The detector keeps, per keyframe, its ORB features and TF-IDF vector. `query` re
 keyframe (>= `retrieval_separation` frames back, score >= `retrieval_score`) and reports a candidate only
 after `temporal_consistency` consecutive queries retrieved neighbouring keyframes. `verify` matches ORB
 descriptors, keeps the fundamental-matrix RANSAC inliers, lifts both sides to 3-D with map depths and fits
-a Sim(3) with RANSAC + Umeyama.
+a Sim(3) with RANSAC + Umeyama; with `loop.pnp_refine` its rotation and translation are then measured again
+by PnP (the old frame's points at their pixels in the new frame): the two cameras of a revisit stand close
+together, so a point's depth error hardly moves its pixel in the new frame, while a 3-D-3-D fit takes it in
+full; the scale is then the median ratio of each point's distance from the new camera in the two maps
+(`depth_ratio_scale`).
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from dinovo_slam.config import LoopConfig
 from dinovo_slam.types import Intrinsics, LoopConstraint
 
 from .interfaces import DetectionContext, LoopProposal, MapView, Proposal, Rejection
+from .relative_pose import relative_pose
 from .sim3 import ransac_umeyama
 from .vocabulary import OrbFeatures, Vocabulary, orb_features
 
@@ -54,6 +59,17 @@ class Verification:
     reason: str = ""
 
 
+def depth_ratio_scale(P_old: np.ndarray, P_new: np.ndarray, t: np.ndarray, fallback: float) -> float:
+    """The Sim(3) scale p_old = s R p_new + t given the translation: per matched point, its distance from the
+    new camera in the old map's units over that in the new map's (rotation keeps lengths), the median in log.
+    Robust to the depth outliers a least-squares (Umeyama) scale takes in, and free of its pull by rotation
+    and translation errors. `fallback` where no point is usable."""
+    num = np.linalg.norm(np.asarray(P_old, float) - np.asarray(t, float)[None, :], axis=1)
+    den = np.linalg.norm(np.asarray(P_new, float), axis=1)
+    ok = (num > 0) & (den > 0) & np.isfinite(num) & np.isfinite(den)
+    return float(np.exp(np.median(np.log(num[ok] / den[ok])))) if ok.any() else float(fallback)
+
+
 def observed_depths(view: MapView, fid: int) -> tuple[np.ndarray, np.ndarray]:
     """Pixels in frame `fid` where map points were observed, and those points' depths in `fid`."""
     if not view.has_frame(fid):
@@ -76,6 +92,7 @@ class ClassicalDetector:
     def __init__(self, cfg: LoopConfig, intrinsics: Intrinsics, vocab: Vocabulary, seed: int = 0) -> None:
         self.timings: dict[str, list[float]] = defaultdict(list)
         self.cfg = cfg
+        self.intrinsics = intrinsics
         self.K = intrinsics.matrix()
         self.Kinv = np.linalg.inv(self.K)
         self.vocab = vocab
@@ -252,8 +269,25 @@ class ClassicalDetector:
             v.reason = f"Sim(3) RANSAC: {n_in} inliers"
             return v
         S = res.sim3  # maps points in `new`'s camera to `old`'s: T_old^-1 T_new
-        v.constraint = LoopConstraint(old, new, S.rotation, S.translation, S.scale, n_in, "classical")
+        R, t, scale = S.rotation, S.translation, S.scale
+        if self.cfg.pnp_refine:
+            R, t, refined = self._pnp(Pa[res.inliers], xb[ok][res.inliers], R, t)
+            if refined:
+                scale = depth_ratio_scale(Pa[res.inliers], Pb[res.inliers], t, scale)
+        v.constraint = LoopConstraint(old, new, R, t, scale, n_in, "classical")
         return v
+
+    def _pnp(self, P_old: np.ndarray, px_new: np.ndarray, R: np.ndarray, t: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """T_old^-1 T_new by PnP of the old frame's points at their pixels in the new frame, from the Sim(3)'s
+        (R, t), and whether PnP gave it (the Sim(3)'s when PnP finds too few inliers: timings pnp_refine_failed)."""
+        t0 = time.perf_counter()
+        guess = np.eye(4)
+        guess[:3, :3], guess[:3, 3] = R, t
+        rp = relative_pose(P_old, px_new, self.intrinsics, guess, int(round(2.0 * self.intrinsics.cx)))
+        key = "pnp_refine" if rp is not None else "pnp_refine_failed"
+        self.timings[key].append(time.perf_counter() - t0)
+        return (R, t, False) if rp is None else (rp.T_ij[:3, :3], rp.T_ij[:3, 3], True)
 
     def _lift(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
         rays = np.c_[xy, np.ones(len(xy))] @ self.Kinv.T

@@ -101,7 +101,11 @@ class AcceptedLoop:
         out = dict(frame_i=c.frame_i, frame_j=c.frame_j, inliers=c.inliers, source=c.source,
                    score=round(self.score, 4), scale=round(float(c.scale), 5),
                    correction_map_units=round(self.correction_map, 4), correction_deg=round(self.correction_deg, 3),
-                   corrected=self.corrected, removed=self.removed, **self.disagreement)
+                   corrected=self.corrected, removed=self.removed, **self.disagreement,
+                   # the measurement itself, T_i^-1 T_j in frame i's units when it was made: a benchmark
+                   # judges it against ground truth (benchmarks/long_run.py)
+                   rotation=np.round(np.asarray(c.rotation, float), 6).tolist(),
+                   translation=np.round(np.asarray(c.translation, float), 5).tolist())
         if metres_per_unit is not None:  # known with ground truth (the Sim(3) alignment's scale)
             out["correction_m"] = round(self.correction_map * metres_per_unit, 4)
         return out
@@ -121,6 +125,7 @@ class LoopCloser:
         self.retired_links: list[LoopConstraint] = []  # proximity pairs to retired frames: pose-graph edges
         self.rejected: list[dict[str, Any]] = []
         self.timings: dict[str, list[float]] = defaultdict(list)
+        self.pose_graph_work: list[tuple[int, int, int]] = []  # per solve: nodes, iterations, loop edges
         self._since_loop = 10**9
         self._since_check = 0
         self.corrections_allowed = True  # False while the last correction has not reached the frontend
@@ -338,7 +343,7 @@ class LoopCloser:
         poses = view.poses_wc(view.frame_ids())  # the poses only: the map's points are not needed
         measured = view.pose_graph_edges()  # the retired map's own relative poses, if frames retired
         live = [l for l in self.loops if not l.removed]
-        result = self.solve_pose_graph(poses, self._kept(view, live) + [c], measured=measured)
+        result = self._solve(poses, self._kept(view, live) + [c], measured=measured)
         bad = [l for l, r in zip(live, result.loop_residuals[:len(live)]) if r > LOOP_RESIDUAL_MAX]
         if result.loop_residuals[-1] > LOOP_RESIDUAL_MAX or bad:
             bad = bad or live  # the new loop cannot be satisfied together with the kept ones
@@ -352,7 +357,7 @@ class LoopCloser:
             for l in bad:
                 self._remove(writer, l, f"conflicts with the better loop {c.frame_i}-{c.frame_j}")
             live = [l for l in self.loops if not l.removed]
-            result = self.solve_pose_graph(poses, self._kept(view, live) + [c], measured=measured)
+            result = self._solve(poses, self._kept(view, live) + [c], measured=measured)
         self.timings["pose_graph"].append(time.perf_counter() - t0)
         T_new = result.poses_wc[c.frame_j]
         moved = float(np.linalg.norm(T_new[:3, 3] - poses[c.frame_j][:3, 3]))
@@ -369,6 +374,13 @@ class LoopCloser:
                  moved, turned, result.error_before, result.error_after)
         self._check_loops(view, writer)
         return True
+
+    def _solve(self, poses: dict[int, np.ndarray], loops: list[LoopConstraint], **kw: Any):
+        """The pose-graph solver, its size and iterations counted (stats: pose_graph_nodes_*, _iterations_*)."""
+        result = self.solve_pose_graph(poses, loops, **kw)
+        self.pose_graph_work.append((int(getattr(result, "nodes", 0)), int(getattr(result, "iterations", 0)),
+                                     len(loops)))
+        return result
 
     def _link_to_retired(self, view: MapView, writer: MapWriter, det: LoopDetector,
                          proposals: list[RetiredLinkProposal]) -> None:
@@ -401,8 +413,8 @@ class LoopCloser:
             t0 = time.perf_counter()
             before = view.poses_wc(view.frame_ids())
             live = [l for l in self.loops if not l.removed]
-            result = self.solve_pose_graph(before, self._kept(view, live) + [c for c, _ in keep],
-                                           measured=view.pose_graph_edges())
+            result = self._solve(before, self._kept(view, live) + [c for c, _ in keep],
+                                 measured=view.pose_graph_edges())
             self.timings["pose_graph"].append(time.perf_counter() - t0)
             ids = writer.correct(result.poses_wc, result.scales, factors)
             log.info("proximity to retired frames corrected the map: %s (largest disagreement %.2f)",
@@ -470,6 +482,11 @@ class LoopCloser:
                                "accepted": sum(not l.removed for l in self.loops),
                                "removed": sum(l.removed for l in self.loops),
                                "rejected_by": self._rejection_counts()}
+        if self.pose_graph_work:
+            work = np.asarray(self.pose_graph_work, dtype=float)
+            for k, name in enumerate(("nodes", "iterations", "loop_edges")):
+                out[f"pose_graph_{name}_mean"] = float(work[:, k].mean())
+                out[f"pose_graph_{name}_max"] = int(work[:, k].max())
         timings = dict(self.timings)
         for det in self.detectors:  # their own steps (retrieval, verification, ...)
             timings.update({k: v for k, v in det.timings.items() if v})

@@ -381,3 +381,29 @@ def test_path_lengths_sum_the_steps_between_two_frames() -> None:
         c = np.array([poses[f][:3, 3] for f in inside]).reshape(-1, 3)
         want = float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum()) if len(c) > 1 else 0.0
         assert paths.between(a, b) == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
+def test_pnp_measures_a_revisit_that_depth_noise_moves_in_a_3d_fit() -> None:
+    """A revisit seen from the same spot (frames 5 and 125: one image, one pose), each side's map depths with
+    10 % noise of their own: the 3-D-3-D Sim(3) moves its translation with that noise; PnP of the old points at
+    their pixels in the new frame does not (a depth error slides a point along its ray, which the nearby new
+    camera sees at nearly the same pixel). Baseline: the same verification without `pnp_refine`."""
+    vocab = train_vocabulary([image(k) for k in range(0, 120, 8)], words=64, seed=0)
+    u, v = np.meshgrid(np.arange(4, W - 4, GRID), np.arange(4, H - 4, GRID))
+    xy = np.c_[u.ravel(), v.ravel()].astype(float)
+    noisy = {f: DEPTH * (1.0 + 0.1 * np.random.default_rng(f).normal(size=len(xy))) for f in (5, 125)}
+    errors = {}
+    for refine in (False, True):
+        cfg = LoopConfig(classical=True, min_inliers=30, pnp_refine=refine)
+        det = ClassicalDetector(cfg, INTR, vocab)
+        for f in (5, 125):
+            det.observe(f, image(f))
+            assert det._describe(f)
+        ver = det.verify(5, 125, lambda f: (xy, noisy[f]))
+        assert ver.constraint is not None, ver.reason
+        c = ver.constraint
+        errors[refine] = (float(np.linalg.norm(c.translation)), float(np.degrees(np.arccos(
+            np.clip((np.trace(c.rotation) - 1.0) / 2.0, -1.0, 1.0)))))
+    assert errors[False][0] > 0.05  # the noise is real: the Sim(3) camera sits that far off (units; depth 8)
+    assert errors[True][0] <= 0.5 * errors[False][0], errors
+    assert errors[True][1] <= max(0.5 * errors[False][1], 0.2), errors

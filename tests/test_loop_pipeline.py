@@ -46,7 +46,10 @@ def test_loop_closure_on_the_synthetic_drive(drive: Path, tmp_path: Path) -> Non
     assert classical, m.get("loop_stats")
     for l in m["loop_closures"]:  # every accepted pair is a true revisit: views of the same street
         assert overlap(gt[l["frame_i"]], gt[l["frame_j"]]), l
-    assert {"frame_i", "frame_j", "inliers", "correction_m", "correction_deg"} <= set(classical[0])
+    assert {"frame_i", "frame_j", "inliers", "correction_m", "correction_deg", "rotation",
+            "translation"} <= set(classical[0])
+    R = np.asarray(classical[0]["rotation"])  # the measured T_i^-1 T_j, judged by benchmarks/long_run.py
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-4)
     assert (ours.run_dir / "map.ply").stat().st_size > 1000
     # the baseline: the same run without loop closure; the loops must at least halve its error
     # (measured: 0.145 m vs 0.404 m, 0.36 of it; the constant-velocity line: 13.7 m)
