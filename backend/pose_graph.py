@@ -152,9 +152,9 @@ def optimize_pose_graph(poses_wc: Mapping[int, np.ndarray], loops: Sequence[Loop
     loop_noise = {m: gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig.loop(m)))
                   for m in (True, False)}
     loop_factors = []
-    for c in loops:
-        fac = gtsam.BetweenFactorSimilarity3(SYM(c.frame_i), SYM(c.frame_j),
-                                             to_similarity3(constraint_matrix(c)), loop_noise[c.measures_scale])
+    measured_loops = to_similarity3_many(np.stack([constraint_matrix(c) for c in loops])) if loops else []
+    for c, S in zip(loops, measured_loops):  # converted in one batch: one call per loop took a third of a solve
+        fac = gtsam.BetweenFactorSimilarity3(SYM(c.frame_i), SYM(c.frame_j), S, loop_noise[c.measures_scale])
         graph.add(fac)
         loop_factors.append(fac)
     params = gtsam.LevenbergMarquardtParams()
@@ -217,10 +217,14 @@ def _fill_chains(M_nodes: np.ndarray, nodes_at: list[int], chains: list[list[np.
     ks: list[int] = []
     starts: list[np.ndarray] = []
     shares: list[np.ndarray] = []
-    for (ia, ib), Ma, Mb, chain in zip(zip(nodes_at[:-1], nodes_at[1:]), M_nodes[:-1], M_nodes[1:], chains):
-        if ib - ia < 2:
-            continue
-        miss = gtsam.Similarity3.Logmap(to_similarity3(np.linalg.inv(Ma @ chain[-1]) @ Mb))
+    long = [k for k, (ia, ib) in enumerate(zip(nodes_at[:-1], nodes_at[1:])) if ib - ia >= 2]
+    if not long:
+        return out
+    ends = np.stack([chains[k][-1] for k in long])
+    gaps = np.linalg.inv(M_nodes[long] @ ends) @ M_nodes[[k + 1 for k in long]]  # batched, as the logs'
+    misses = [gtsam.Similarity3.Logmap(S) for S in to_similarity3_many(gaps)]  # conversions
+    for k, miss in zip(long, misses):
+        ia, ib, Ma, chain = nodes_at[k], nodes_at[k + 1], M_nodes[k], chains[k]
         inner = np.arange(ia + 1, ib)
         ks.extend(inner.tolist())
         starts.append(Ma @ np.asarray(chain[:-1]))  # odometry placement of a+1 .. b-1
