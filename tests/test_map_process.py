@@ -100,27 +100,22 @@ def no_loop_run(drive_and_revisit: Path, tmp_path_factory) -> dict:
 @pytest.mark.slow
 def test_loops_halve_the_error_of_the_run_without_them(loop_run, no_loop_run: dict) -> None:
     """Not a fixed percentage: the drive without loops already scores 0.17 %, under the 1 % this test used
-    to ask. Measured: 0.055 m against 0.276 m (0.20); with the 21 px LK window 0.203 m against 0.790 m,
+    to ask. Measured: 0.053 m against 0.276 m (0.19; 0.055 m before loops were measured by PnP); with the 21 px LK window 0.203 m against 0.790 m,
     and 0.461 m without the final refinement (its last correction was still pending at the end)."""
     loop = loop_run.metrics
     assert loop["ate_rmse_m"] <= 0.5 * no_loop_run["ate_rmse_m"], (loop["ate_rmse_m"], no_loop_run["ate_rmse_m"])
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "measured with the 11 px Lucas-Kanade window: 0.851 m against 0.276 m without loops (0.122 m against "
-    "0.772 m with the old 21 px window). The weak classical loop 0-137 (33 inliers, scale 1.117) is now "
-    "kept (with 21 px its 8.8 degree correction conflicted with loop 9-159 and was removed); once the start "
-    "is retired the pose graph bends the retired map to it and the later loops (220 and 377 inliers) do "
-    "not undo it (error spread over the whole drive). loop.min_inliers=40: 0.280 m. Every frame in iSAM2 "
-    "(test_loops_halve_the_error_of_the_run_without_them) is not affected"))
 def test_loops_still_close_on_frozen_landmarks(drive_and_revisit: Path, tmp_path: Path, no_loop_run: dict) -> None:
     """With a small active region (backend.active_keyframes) the revisited start is retired when the drive
     comes back to it: the classical loop and the proximity pairs must still close on the frozen map
     (proximity pairs to retired frames join the Sim(3) pose graph, which re-solves the retired map from the
     relative poses it had when it retired, kept loops converted to the rescaled map's units) and halve the
-    error of the run without loops. Measured 0.122 m against 0.772 m (1.66 m before the retired map kept
-    its own measurements and proximity joined the pose graph); every frame in iSAM2: 0.170 m."""
+    error of the run without loops. Measured 0.085 m against 0.276 m (0.31), with classical loops measured
+    by PnP (`loop.pnp_refine`). Before that, with the 11 px Lucas-Kanade window, it failed: 0.851 m, the
+    weak loop 0-137 (33 inliers) measured a Sim(3) scale of 1.117 by the 3-D-3-D fit (1.017 by the depth
+    ratio after PnP) and, once the start was retired, bent the retired map to it."""
     res = run(drive_and_revisit, tmp_path / "frozen", "kitti_loop", f"backend.process_lag_frames={LAG}",
               "backend.active_keyframes=40", "backend.landmark_prior_px=200",
               "backend.freeze_every=10")  # the schedule the figures above were measured with (default now 50)
