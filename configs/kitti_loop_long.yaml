@@ -11,6 +11,10 @@
 # average): on the tour (AMD EPYC box) iSAM2 update p99 / max 0.65 / 1.98 -> 0.47 / 1.03 s, waits 27 -> 21 %,
 # ATE 4.57 -> 3.00 m (without loops 19.36 m either way); the map has half the points (completeness 16.7 ->
 # 8.4 %, median point error 0.93 -> 0.99 m; benchmarks/RESULTS.md, eighteenth round).
+# A loop corrects the map when the map disagrees with it by more than one keyframe step (about 0.95 m on the
+# tour; the default, 3, was set when the loops' own translations were a median 1.8 m off: measured by PnP they
+# are 0.04 m, p99 0.6 m): tour ATE 3.62 -> 2.71 m, 13 -> 25 corrections, waits 1.9 -> 3.8 % of the wall time
+# (benchmarks/RESULTS.md, twentieth round).
 base: kitti_loop
 backend:
   active_keyframes: 200
@@ -19,3 +23,4 @@ backend:
   max_landmarks_per_frame: 32
 loop:
   retrieval_every: 3
+  correct_min_steps: 1.0
