@@ -101,7 +101,10 @@ class AcceptedLoop:
         out = dict(frame_i=c.frame_i, frame_j=c.frame_j, inliers=c.inliers, source=c.source,
                    score=round(self.score, 4), scale=round(float(c.scale), 5),
                    correction_map_units=round(self.correction_map, 4), correction_deg=round(self.correction_deg, 3),
-                   corrected=self.corrected, removed=self.removed, **self.disagreement,
+                   corrected=self.corrected, removed=self.removed,
+                   # inf (no keyframe step to measure in) is not JSON: written as null
+                   **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                      for k, v in self.disagreement.items()},
                    # the measurement itself, T_i^-1 T_j in frame i's units when it was made: a benchmark
                    # judges it against ground truth (benchmarks/long_run.py)
                    rotation=np.round(np.asarray(c.rotation, float), 6).tolist(),

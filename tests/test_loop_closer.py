@@ -407,3 +407,19 @@ def test_pnp_measures_a_revisit_that_depth_noise_moves_in_a_3d_fit() -> None:
     assert errors[False][0] > 0.05  # the noise is real: the Sim(3) camera sits that far off (units; depth 8)
     assert errors[True][0] <= 0.5 * errors[False][0], errors
     assert errors[True][1] <= max(0.5 * errors[False][1], 0.2), errors
+
+
+def test_a_loop_s_summary_is_strict_json() -> None:
+    """A loop measured where the map had no keyframe step (disagreement in steps: inf) still writes valid
+    JSON to metrics.json (null), with its measurement (rotation, translation)."""
+    import json
+
+    from dinovo_slam.loop.closer import AcceptedLoop
+    from dinovo_slam.types import LoopConstraint
+
+    c = LoopConstraint(3, 90, np.eye(3), np.array([0.5, 0.0, 0.1]), 1.02, 40, "classical")
+    loop = AcceptedLoop(c, 0.5, 0.2, 1.0, disagreement=dict(disagreement_steps=float("inf"), disagreement_deg=0.4,
+                                                            frame_i_retired=True))
+    out = json.loads(json.dumps(loop.as_dict(2.0), allow_nan=False))
+    assert out["disagreement_steps"] is None and out["disagreement_deg"] == 0.4
+    assert out["translation"] == [0.5, 0.0, 0.1] and out["correction_m"] == 0.4
