@@ -295,7 +295,7 @@ def test_the_long_drive_preset_is_kitti_loop_with_a_bounded_map() -> None:
     # the settings the 4,500-frame tour is measured with (benchmarks/long_run.py)
     assert load_config("kitti_loop_long") == load_config(
         "kitti_loop", ["backend.active_keyframes=200", "backend.landmark_prior_px=200", "backend.update_every=3",
-                       "backend.max_landmarks_per_frame=32", "loop.retrieval_every=3"])
+                       "backend.max_landmarks_per_frame=32", "loop.retrieval_every=3", "loop.correct_min_steps=1.0"])
 
 
 # --- per-kind frontend sections ---------------------------------------------------------------------------
