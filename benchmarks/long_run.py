@@ -27,6 +27,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 from dinovo_slam.evaluation import evaluate  # noqa: E402
+from dinovo_slam.loop.closer import rotation_angle_deg  # noqa: E402
 from dinovo_slam.trajectory import Trajectory, read_kitti  # noqa: E402
 
 TRUE_LOOP_M = 15.0  # a loop is true in ground truth when its cameras are this close ...
@@ -121,12 +122,12 @@ def judge_loops(loops: list[dict], gt: Trajectory, metres_per_unit: float | None
             continue
         Ti, Tj = gt.poses[int(l["frame_i"])], gt.poses[int(l["frame_j"])]
         dist = float(np.linalg.norm(Ti[:3, 3] - Tj[:3, 3]))
-        ang = _angle_deg(Ti[:3, :3].T @ Tj[:3, :3])
+        ang = rotation_angle_deg(Ti[:3, :3].T @ Tj[:3, :3])
         row = dict(frame_i=int(l["frame_i"]), frame_j=int(l["frame_j"]), source=l.get("source"),
                    gt_distance_m=round(dist, 2), gt_angle_deg=round(ang, 1))
         if "rotation" in l and "translation" in l and metres_per_unit:
             rel = np.linalg.inv(Ti) @ Tj
-            rot_err = _angle_deg(np.asarray(l["rotation"], float).T @ rel[:3, :3])
+            rot_err = rotation_angle_deg(np.asarray(l["rotation"], float).T @ rel[:3, :3])
             t_err = float(np.linalg.norm(np.asarray(l["translation"], float) * metres_per_unit - rel[:3, 3]))
             row.update(rotation_error_deg=round(rot_err, 2), translation_error_m=round(t_err, 2))
             row["true"] = bool(dist < TRUE_LOOP_M and rot_err <= MEASURE_MAX_DEG)
@@ -134,10 +135,6 @@ def judge_loops(loops: list[dict], gt: Trajectory, metres_per_unit: float | None
             row["true"] = bool(dist < TRUE_LOOP_M and ang < TRUE_LOOP_DEG)
         out.append(row)
     return out
-
-
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
 def plot(frames: dict, batches: dict, path: Path, title: str) -> None:

@@ -271,9 +271,10 @@ class ClassicalDetector:
         S = res.sim3  # maps points in `new`'s camera to `old`'s: T_old^-1 T_new
         R, t, scale = S.rotation, S.translation, S.scale
         if self.cfg.pnp_refine:
-            R, t, refined = self._pnp(Pa[res.inliers], xb[ok][res.inliers], R, t)
+            P_old = Pa[res.inliers]
+            R, t, refined = self._pnp(P_old, xb[ok][res.inliers], R, t)
             if refined:
-                scale = depth_ratio_scale(Pa[res.inliers], Pb[res.inliers], t, scale)
+                scale = depth_ratio_scale(P_old, Pb[res.inliers], t, scale)
         v.constraint = LoopConstraint(old, new, R, t, scale, n_in, "classical")
         return v
 

@@ -16,7 +16,7 @@ import pytest
 from dinovo_slam.backend.pose_graph import optimize_pose_graph
 from dinovo_slam.config import LoopConfig
 from dinovo_slam.loop.classical import ClassicalDetector
-from dinovo_slam.loop.closer import LoopCloser, PathLengths
+from dinovo_slam.loop.closer import LoopCloser, PathLengths, rotation_angle_deg
 from dinovo_slam.loop.vocabulary import train_vocabulary
 from dinovo_slam.map_io import ObservationLog
 from dinovo_slam.types import Estimate, FactorBatch, Frame, Intrinsics
@@ -402,8 +402,7 @@ def test_pnp_measures_a_revisit_that_depth_noise_moves_in_a_3d_fit() -> None:
         ver = det.verify(5, 125, lambda f: (xy, noisy[f]))
         assert ver.constraint is not None, ver.reason
         c = ver.constraint
-        errors[refine] = (float(np.linalg.norm(c.translation)), float(np.degrees(np.arccos(
-            np.clip((np.trace(c.rotation) - 1.0) / 2.0, -1.0, 1.0)))))
+        errors[refine] = (float(np.linalg.norm(c.translation)), rotation_angle_deg(c.rotation))
     assert errors[False][0] > 0.05  # the noise is real: the Sim(3) camera sits that far off (units; depth 8)
     assert errors[True][0] <= 0.5 * errors[False][0], errors
     assert errors[True][1] <= max(0.5 * errors[False][1], 0.2), errors
