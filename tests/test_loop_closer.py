@@ -405,7 +405,7 @@ def test_pnp_measures_a_revisit_that_depth_noise_moves_in_a_3d_fit() -> None:
         errors[refine] = (float(np.linalg.norm(c.translation)), rotation_angle_deg(c.rotation))
     assert errors[False][0] > 0.05  # the noise is real: the Sim(3) camera sits that far off (units; depth 8)
     assert errors[True][0] <= 0.5 * errors[False][0], errors
-    assert errors[True][1] <= max(0.5 * errors[False][1], 0.2), errors
+    assert errors[True][1] <= 0.5 * errors[False][1], errors
 
 
 def test_a_loop_s_summary_is_strict_json() -> None:
