@@ -317,6 +317,42 @@ def test_reseed_takes_as_many_batch_eliminations_as_reseed_steps(exact_sim, step
     assert np.allclose(be.pose_wc(newest), shift @ est.poses_wc[newest], atol=1e-4)
 
 
+def _gauss_newton(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, steps: int) -> gtsam.Values:
+    for _ in range(steps):
+        values = values.retract(graph.linearize(values).optimize())
+    return values
+
+
+def test_reseed_s_batch_steps_are_the_gauss_newton_steps_of_its_graph(exact_sim):
+    """The re-seed's steps before iSAM2 is built are plain batch solves: after `reseed_steps` = 3 the map is
+    where three Gauss-Newton steps from the re-seeded values put it, and one step (what skipping the batch
+    steps would give) is far from there."""
+    est = make(exact_sim)[0].estimate()
+    frames = sorted(est.poses_wc)
+    bent = {}
+    for k, f in enumerate(frames):  # a bend the landmarks do not follow: the steps have work to do
+        c, s = np.cos(0.01 * k), np.sin(0.01 * k)
+        B = np.eye(4)
+        B[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+        B[:3, 3] = [0.02 * k, 0.0, 0.0]
+        bent[f] = B @ est.poses_wc[f]
+    results = {}
+    for steps in (1, 3):
+        be, _ = make(exact_sim, reseed_steps=steps)
+        be.reseed(bent)
+        graph, seed = be.factor_graph()
+        results[steps] = (be.estimate(), _gauss_newton(graph, seed, steps), _gauss_newton(graph, seed, 1))
+    got, want, one_step = results[3]
+    gap = max(np.linalg.norm(one_step.atPose3(X(f)).translation() - want.atPose3(X(f)).translation())
+              for f in frames)
+    assert gap > 1e-4, gap  # one step is not yet there
+    for f in frames:
+        assert np.allclose(got.poses_wc[f], want.atPose3(X(f)).matrix(), atol=gap * 1e-3)
+    ones, want1, _ = results[1]
+    for f in frames:
+        assert np.allclose(ones.poses_wc[f], want1.atPose3(X(f)).matrix(), atol=gap * 1e-3)
+
+
 # ---------------------------------------------------------------- degenerate input
 
 
