@@ -125,6 +125,18 @@ class _Pending:
 
 
 @dataclass
+class _Retirement:
+    """A planned retirement (`_plan_retirement`): its op (anchors and constraint priors in, `op.remove`
+    out), the retiring frames with their poses, the anchors by frame, and how many landmarks froze."""
+
+    op: "_Op"
+    old: list[int]
+    poses: dict[int, np.ndarray]
+    anchors: dict[int, int]
+    frozen: int
+
+
+@dataclass
 class _FrozenTable:
     """The frozen landmarks flattened: row of each patch id (-1: not frozen), host frame and point in the
     host's camera frame per row."""
@@ -218,7 +230,8 @@ class IsamBackend:
                             edges_invalid=0, edges_to_host=0, patches_received=0, patches_inserted=0,
                             patches_invalid=0, patches_far=0, pose_constraints=0, factors_removed=0,
                             edges_to_frozen=0, edges_to_retired=0, landmarks_frozen=0, frames_retired=0,
-                            corrections_reseeded=0, corrections_regauged=0, patches_capped=0)
+                            corrections_reseeded=0, corrections_regauged=0, patches_capped=0,
+                            retirements_in_reseed=0)
         self.correction_fits: list[dict] = []  # per correction with rigid_correction_steps: its RigidFit
         # after a change of world frame (_regauge): the poses the correction gives the frames in iSAM2, which
         # keeps its own values until the loop's constraint has pulled them there (empty after a re-seed)
@@ -401,11 +414,14 @@ class IsamBackend:
         self._submit(plan)
 
     def reseed(self, poses_wc: Mapping[int, np.ndarray], scales: Mapping[int, float] | None = None,
-               constraints: Sequence[tuple] = ()) -> list[int]:
+               constraints: Sequence[tuple] = (), retire_before: int | None = None) -> list[int]:
         """Replace the estimate after a Sim(3) pose-graph correction and rebuild iSAM2, keeping every factor.
 
         `constraints`: pose constraints (as `add_pose_constraints` takes them, e.g. the loop that caused the
         correction) inserted with the rebuild instead of in an update after it; returns their indices.
+        `retire_before`: frames older than it retire (`retire_before`, planned on the map before the
+        correction) in the same rebuild, which then builds only what stays instead of a retirement
+        rebuilding the region once more soon after.
 
         `poses_wc`: corrected T_wc per frame (frames left out keep their estimate). `scales`: per host frame,
         the factor by which the correction scales that frame's landmark depths (default 1). Each landmark is
@@ -430,6 +446,17 @@ class IsamBackend:
                 if fit.within(self.cfg.rigid_correction_steps, self.cfg.rigid_correction_deg,
                               self.cfg.rigid_correction_scale):
                     return self._regauge(fit, new_poses, scales, constraints)
+            variables = self._variable_keys()
+            with self._plan_lock:
+                folded = self._plan_retirement(int(retire_before)) if retire_before is not None else None
+                if folded is not None:  # its factors leave with this rebuild, its anchors come in with it
+                    hs = np.asarray([h for h in folded.op.remove if self._h_slot[h] >= 0], dtype=np.int64)
+                    self._h_slot[hs] = -1
+                    self._num_factors -= int(hs.size)
+                    for f in folded.old:
+                        self._retired[f] = folded.poses[f]  # moved to its corrected pose below
+                    self._finish_retirement(folded)
+                    self._counts["retirements_in_reseed"] += 1
             est = self._isam.calculateEstimate()
             values = gtsam.Values()
             poses: dict[int, np.ndarray] = {}
@@ -458,13 +485,16 @@ class IsamBackend:
             with self._plan_lock:  # after the retired poses moved: a constraint to one becomes a prior there
                 cop = self._finish_plan(self._plan_constraints(constraints, "re-seed constraints"))
             self._h_slot = _grow(self._h_slot, self._n_handles, -1)
-            self._rebuild(values, replace, kind="reseed", extra=dict(zip(cop.handles, cop.factors)),
-                          batch_steps=self.cfg.reseed_steps - 1)
+            extra = dict(zip(folded.op.handles, folded.op.factors)) if folded is not None else {}
+            extra.update(zip(cop.handles, cop.factors))
+            self._rebuild(values, replace, kind="reseed", extra=extra, batch_steps=self.cfg.reseed_steps - 1)
             self.correction_targets = {}
             self._counts["corrections_reseeded"] += 1
             if self.cfg.rigid_correction_steps > 0.0:
                 self.correction_fits.append({**fit.as_dict(), "regauged": False})
             self._initial = values
+            if folded is not None:
+                self._drop_absent(variables)
             with self._plan_lock:
                 self._p_last_guess.update(poses)
                 if self._gauge_frame in poses:
@@ -544,9 +574,9 @@ class IsamBackend:
         array operation (a loop per landmark took 0.5 s of a re-seed at 13,000 landmarks)."""
         if not self._landmarks:
             return
-        pids = np.fromiter(self._landmarks, dtype=np.int64, count=len(self._landmarks))
-        hosts = np.fromiter((h for h, _ in self._landmarks.values()), dtype=np.int64, count=pids.size)
-        P = np.array([est.atPoint3(L(int(p))) for p in pids], dtype=np.float64).reshape(-1, 3)
+        pids = np.sort(np.fromiter(self._landmarks, dtype=np.int64, count=len(self._landmarks)))
+        hosts = np.fromiter((self._landmarks[p][0] for p in pids.tolist()), dtype=np.int64, count=pids.size)
+        P = self._points_of(est, pids)
         moving = np.isin(hosts, np.fromiter(poses, dtype=np.int64, count=len(poses)))
         for host in np.unique(hosts[moving]).tolist():
             m = hosts == host
@@ -555,6 +585,17 @@ class IsamBackend:
             P[m] = p_c @ T_new[:3, :3].T + T_new[:3, 3]
         for pid, p in zip(pids.tolist(), P):
             values.insert(L(pid), gtsam.Point3(p))
+
+    @staticmethod
+    def _points_of(values: gtsam.Values, pids: np.ndarray) -> np.ndarray:
+        """The points of landmarks `pids` (sorted) in `values`: one C++ call when `values` holds exactly
+        those landmarks (iSAM2's estimate: its only Point3s, in key order, and L(p) orders as p), else one
+        lookup each (KeyError-like failure for a missing one, as before)."""
+        keys = np.asarray(values.keys(), dtype=np.uint64)
+        lm = keys[(keys >> np.uint64(56)) == np.uint64(_L_CHR)] & np.uint64((1 << 56) - 1)
+        if np.array_equal(lm.astype(np.int64), pids):
+            return np.asarray(gtsam.utilities.extractPoint3(values), dtype=np.float64).reshape(-1, 3)
+        return np.array([values.atPoint3(L(int(p))) for p in pids], dtype=np.float64).reshape(-1, 3)
 
     def refine(self, iterations: int = 2) -> None:
         """Gauss-Newton iterations over the whole graph: rebuild iSAM2 linearised at the current estimate.
@@ -590,72 +631,83 @@ class IsamBackend:
         scale). Returns the number of frames retired.
         """
         with self._lock, self._plan_lock:
-            b = int(boundary)
-            old = sorted(f for f in self._frames if f < b)
-            stay = sorted(f for f in self._frames if f >= b)
-            if not old or len(stay) < ANCHOR_FRAMES:
+            plan = self._plan_retirement(int(boundary))
+            if plan is None:
                 return 0
-            n = self._n_handles
-            live = np.nonzero(self._h_live[:n])[0]
-            keys = self._h_keys[live]
-            old_keys = np.array([X(f) for f in old], dtype=np.uint64).view(np.int64)
-            touches_old = np.isin(keys, old_keys).any(axis=1)
-            # landmarks: hosted by a retiring frame, or left with fewer than two observations
-            lost = keys[touches_old].ravel()
-            lost = lost[(lost >> 56) == _L_CHR] & ((1 << 56) - 1)
-            pids_lost, counts = np.unique(lost, return_counts=True)
-            freeze = [pid for pid, host in self._p_landmarks.items() if host < b]
-            hosted_old = set(freeze)
-            for pid, k in zip(pids_lost.tolist(), counts.tolist()):
-                if pid in hosted_old or pid not in self._p_landmarks:
-                    continue
-                hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
-                if int(self._h_live[hs].sum()) - 1 - k < 2:  # minus its prior and the removed observations
-                    freeze.append(pid)
-            remove = set(live[touches_old].tolist())
-            for pid in freeze:
-                hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
-                remove.update(hs[self._h_live[hs]].tolist())
-            poses = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in {*old, *stay[:ANCHOR_FRAMES]}}
-            by_host: dict[int, list[int]] = {}
-            for pid in freeze:
-                by_host.setdefault(self._p_landmarks[pid], []).append(pid)
-            for host, pids in by_host.items():
-                T = poses[host] if host in poses else self._isam.calculateEstimatePose3(X(host)).matrix()
-                P = np.array([self._isam.calculateEstimatePoint3(L(p)) for p in pids]).reshape(-1, 3)
-                self._add_frozen(host, np.asarray(pids, np.int64), (P - T[:3, 3]) @ T[:3, :3],
-                                 np.array([self._landmarks[p][1] for p in pids], np.uint8).reshape(-1, 3))
-            op = _Op("factors", f"retire {len(old)} frames before {b}", values=gtsam.Values(), record="retire")
-            anchors = {f: self._new_handle(op, F.gauge_prior(X(f), poses[f]), X(f)) for f in stay[:ANCHOR_FRAMES]
-                       if f not in self._anchors}
-            # a pose constraint between a retiring frame and one that stays becomes a prior on the latter
-            retiring = {f: poses[f] for f in old}
-            kept = [(h, self._between[h]) for h in sorted(remove) if h in self._between]
-            for h, (fi, fj, T, cov, robust) in kept:
-                if (fi in retiring) != (fj in retiring):
-                    self._replaced[h] = self._plan_constraint(op, fi, fj, T, cov, robust, retiring)
-                else:
-                    self._left_with_retired.add(h)
-            self._left_with_retired.update(h for h in remove if h in self._con_priors)  # its frame retires
-            self._record_retired_edges(old, stay[0], poses)
-            self._finish_plan(op)
-            self._forget(sorted(remove))
-            for pid in freeze:
-                self._p_landmarks.pop(pid, None)
-                self._p_patch_handles.pop(pid, None)
-            for pid in [p for p, d in self._p_pending.items() if d.host < b]:
-                del self._p_pending[pid]  # they would be inserted with a retired host
-            op.remove = sorted(remove)
-            self._h_slot = _grow(self._h_slot, self._n_handles, -1)
-            self._apply_retire(op, old, poses)
-            self._anchors.update(anchors)
-            for f in old:
-                self._anchors.pop(f, None)
-                self._p_frames.discard(f)
-            self._counts["landmarks_frozen"] += len(freeze)
-            self._counts["frames_retired"] += len(old)
-            self._counts["factors_removed"] += len(remove)
-            return len(old)
+            self._apply_retire(plan.op, plan.old, plan.poses)
+            self._finish_retirement(plan)
+            return len(plan.old)
+
+    def _plan_retirement(self, b: int) -> "_Retirement | None":
+        """The bookkeeping of `retire_before(b)` (landmarks frozen, constraints to retiring frames turned
+        into priors, anchors planned, the factors to remove listed) without touching iSAM2; None if nothing
+        retires. Holds both locks."""
+        old = sorted(f for f in self._frames if f < b)
+        stay = sorted(f for f in self._frames if f >= b)
+        if not old or len(stay) < ANCHOR_FRAMES:
+            return None
+        n = self._n_handles
+        live = np.nonzero(self._h_live[:n])[0]
+        keys = self._h_keys[live]
+        old_keys = np.array([X(f) for f in old], dtype=np.uint64).view(np.int64)
+        touches_old = np.isin(keys, old_keys).any(axis=1)
+        # landmarks: hosted by a retiring frame, or left with fewer than two observations
+        lost = keys[touches_old].ravel()
+        lost = lost[(lost >> 56) == _L_CHR] & ((1 << 56) - 1)
+        pids_lost, counts = np.unique(lost, return_counts=True)
+        freeze = [pid for pid, host in self._p_landmarks.items() if host < b]
+        hosted_old = set(freeze)
+        for pid, k in zip(pids_lost.tolist(), counts.tolist()):
+            if pid in hosted_old or pid not in self._p_landmarks:
+                continue
+            hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
+            if int(self._h_live[hs].sum()) - 1 - k < 2:  # minus its prior and the removed observations
+                freeze.append(pid)
+        remove = set(live[touches_old].tolist())
+        for pid in freeze:
+            hs = np.frombuffer(self._p_patch_handles.get(pid, array("q")), dtype=np.int64)
+            remove.update(hs[self._h_live[hs]].tolist())
+        poses = {f: self._isam.calculateEstimatePose3(X(f)).matrix() for f in {*old, *stay[:ANCHOR_FRAMES]}}
+        by_host: dict[int, list[int]] = {}
+        for pid in freeze:
+            by_host.setdefault(self._p_landmarks[pid], []).append(pid)
+        for host, pids in by_host.items():
+            T = poses[host] if host in poses else self._isam.calculateEstimatePose3(X(host)).matrix()
+            P = np.array([self._isam.calculateEstimatePoint3(L(p)) for p in pids]).reshape(-1, 3)
+            self._add_frozen(host, np.asarray(pids, np.int64), (P - T[:3, 3]) @ T[:3, :3],
+                             np.array([self._landmarks[p][1] for p in pids], np.uint8).reshape(-1, 3))
+        op = _Op("factors", f"retire {len(old)} frames before {b}", values=gtsam.Values(), record="retire")
+        anchors = {f: self._new_handle(op, F.gauge_prior(X(f), poses[f]), X(f)) for f in stay[:ANCHOR_FRAMES]
+                   if f not in self._anchors}
+        # a pose constraint between a retiring frame and one that stays becomes a prior on the latter
+        retiring = {f: poses[f] for f in old}
+        kept = [(h, self._between[h]) for h in sorted(remove) if h in self._between]
+        for h, (fi, fj, T, cov, robust) in kept:
+            if (fi in retiring) != (fj in retiring):
+                self._replaced[h] = self._plan_constraint(op, fi, fj, T, cov, robust, retiring)
+            else:
+                self._left_with_retired.add(h)
+        self._left_with_retired.update(h for h in remove if h in self._con_priors)  # its frame retires
+        self._record_retired_edges(old, stay[0], poses)
+        self._finish_plan(op)
+        self._forget(sorted(remove))
+        for pid in freeze:
+            self._p_landmarks.pop(pid, None)
+            self._p_patch_handles.pop(pid, None)
+        for pid in [p for p, d in self._p_pending.items() if d.host < b]:
+            del self._p_pending[pid]  # they would be inserted with a retired host
+        op.remove = sorted(remove)
+        self._h_slot = _grow(self._h_slot, self._n_handles, -1)
+        return _Retirement(op, old, poses, anchors, len(freeze))
+
+    def _finish_retirement(self, plan: "_Retirement") -> None:
+        self._anchors.update(plan.anchors)
+        for f in plan.old:
+            self._anchors.pop(f, None)
+            self._p_frames.discard(f)
+        self._counts["landmarks_frozen"] += plan.frozen
+        self._counts["frames_retired"] += len(plan.old)
+        self._counts["factors_removed"] += len(plan.op.remove)
 
     def _record_retired_edges(self, old: list[int], first_staying: int, poses: Mapping[int, np.ndarray]) -> None:
         """Each retiring frame's relative Sim(3) to its successor, in original units (see _retired_edges)."""
@@ -737,12 +789,19 @@ class IsamBackend:
     def _rebuild_without(self, op: _Op, hs: np.ndarray, values: gtsam.Values, kind: str) -> None:
         """A rebuild with the factors `hs` out and `op`'s planned factors in; the variables it leaves without
         a factor leave the graph."""
-        before = {X(f) for f in self._frames} | {L(p) for p in self._landmarks}
+        before = self._variable_keys()
         self._h_slot[hs] = -1
         self._num_factors -= int(hs.size)
         self._rebuild(values, {}, kind=kind, extra=dict(zip(op.handles, op.factors)))
-        present = self._isam.getLinearizationPoint()
-        self._drop_variables([k for k in before if not present.exists(k)])
+        self._drop_absent(before)
+
+    def _variable_keys(self) -> set[int]:
+        return {X(f) for f in self._frames} | {L(p) for p in self._landmarks}
+
+    def _drop_absent(self, before: Iterable[int]) -> None:
+        """The variables of `before` that the last rebuild left without a factor leave the graph."""
+        exists = self._isam.valueExists  # not getLinearizationPoint: a copy of every value
+        self._drop_variables([k for k in before if not exists(k)])
 
     def _drop_variables(self, keys: Iterable[int]) -> None:
         """iSAM2 side: these variables left the graph (their last factor was removed)."""
@@ -1397,8 +1456,8 @@ class IsamBackend:
             graph, slot_of = self._rebuild_graph(held, live, replace)
             added = np.array([h for h in (extra or {}) if self._h_live[h]], dtype=np.int64)
             first_added = graph.size()
-            for h in added.tolist():
-                graph.push_back(extra[h])
+            for h in added.tolist():  # a planned factor re-centred by `replace` (a folded retirement's anchor)
+                graph.push_back(replace.get(h, extra[h]))
             isam = gtsam.ISAM2(self._params())
             t0 = time.perf_counter()
             if not graph.size():

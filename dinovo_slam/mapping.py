@@ -307,7 +307,18 @@ class MapService:
         backend's poses before and after it go to the frontend with this batch's acknowledgement."""
         frames = self.backend.frame_ids()
         before = self.backend.poses_wc(frames)
-        ids = list(self.backend.reseed(poses_wc, scales, constraints))
+        b = self.cfg.backend
+        # the re-seed rebuilds the region anyway: the frames beyond the newest active_keyframes retire in it
+        # (instead of a retirement rebuilding the region again soon after; backend.retire_with_correction)
+        boundary = None
+        if b.active_keyframes > 0 and b.retire_with_correction is not None and len(frames) > b.active_keyframes:
+            beyond = self.backend.sizes()["frames"] - b.active_keyframes
+            if beyond >= max(1, b.retire_with_correction):
+                boundary = frames[-b.active_keyframes]
+        retired = self.backend.sizes()["retired_frames"]
+        ids = list(self.backend.reseed(poses_wc, scales, constraints, retire_before=boundary))
+        if self.backend.sizes()["retired_frames"] > retired:
+            self._since_retirement = 0
         if self._before is None:  # several corrections after one batch: from before the first to after the last
             self._before = before
         # a change of world frame (backend.rigid_correction_steps) leaves iSAM2's region where it was, to be

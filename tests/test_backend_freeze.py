@@ -247,3 +247,52 @@ def test_a_kept_loop_is_converted_to_the_units_of_the_rescaled_map():
     np.testing.assert_allclose(now.translation, [1.5, 0.0, 3.0])
     assert now.scale == pytest.approx(1.1 * 1.5)  # p_i = s R p_j + t: i's side grew x1.5
     assert in_current_units(c, {3: 1.0, 90: 2.0}) is c
+
+
+def _bent(poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """A correction of the kind a pose graph gives: the map shifted and bent a little more at each frame."""
+    out = {}
+    for k, (f, T) in enumerate(sorted(poses.items())):
+        c, s = np.cos(0.004 * k), np.sin(0.004 * k)
+        B = np.eye(4)
+        B[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+        B[:3, 3] = [0.8, -0.3, 0.01 * k]
+        out[f] = B @ T
+    return out
+
+
+def test_a_reseed_that_retires_builds_the_map_a_retirement_then_the_reseed_builds(long_sim):
+    """`reseed(retire_before=b)` (backend.retire_with_correction) does the retirement's work in the re-seed's
+    own rebuild: the same frames retire, the same landmarks freeze, the same factors stay, and the map lands
+    where a retirement followed by the re-seed puts it, with one batch elimination less. Were the
+    retirement's anchors left at their uncorrected poses, they would hold the region ~1 unit back."""
+    results = {}
+    for fold in (False, True):
+        be = feed(long_sim, ACTIVE)
+        be.refine(3)
+        frames = be.frame_ids()
+        new = _bent({f: be.pose_wc(f) for f in frames})
+        n_records = len(be.records)
+        if fold:
+            be.reseed(new, retire_before=frames[-ACTIVE])
+        else:
+            be.retire_before(frames[-ACTIVE])
+            be.reseed(new)
+        results[fold] = (be, new, [r.kind for r in be.records[n_records:]])
+    (a, new, kinds_a), (b, _, kinds_b) = results[False], results[True]
+    assert "retire" in kinds_a and "retire" not in kinds_b
+    assert len([k for k in kinds_b if k == "reseed"]) == len([k for k in kinds_a if k == "reseed"])
+    sa, sb = a.stats(), b.stats()
+    for key in ("frames", "retired_frames", "frozen_landmarks", "landmarks", "factors"):
+        assert sa[key] == sb[key], key
+    assert sb["retirements_in_reseed"] == 1
+    # the two start their Gauss-Newton steps from seeds 0.02 apart (the retirement re-balances the region
+    # before the re-seed in one, not in the other): converged, they are the same map
+    a.refine(4)
+    b.refine(4)
+    ea, eb = a.estimate(), b.estimate()
+    assert np.array_equal(ea.point_ids, eb.point_ids)
+    moved = 0.8  # the correction moves every frame by the shift at least
+    gap = max(np.linalg.norm(ea.poses_wc[f][:3, 3] - eb.poses_wc[f][:3, 3]) for f in ea.poses_wc)
+    assert gap < 1e-3 * moved
+    assert np.median(np.linalg.norm(ea.points_w - eb.points_w, axis=1)) < 1e-3 * moved
