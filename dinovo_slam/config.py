@@ -183,9 +183,9 @@ class BackendConfig(Section):
                              "beyond the newest active_keyframes in iSAM2, its re-seed retires them in its own "
                              "rebuild (one batch elimination of the 200 that stay, instead of the re-seed's of "
                              "the larger region and, soon after, a retirement's). 4,500-frame tour: correction "
-                             "max 2.10 -> 1.66 s, retirements 58 -> 48 s in all, waits 3.5 -> 0.8 %; ATE 2.39 "
-                             "-> 3.10 m (25: 2.69 s, 2.95 m; benchmarks/RESULTS.md, 21st round). null: "
-                             "corrections never retire")
+                             "max 2.10 -> 1.56 s, retirements 59 -> 46 s in all, waits 3.5 -> 0.5 % of the "
+                             "wall time; ATE 2.39 -> 3.10 m (25: 2.69 s, 2.95 m; benchmarks/RESULTS.md, 21st "
+                             "round). null: corrections never retire")
     rigid_correction_steps: float = Field(
         0.0, ge=0.0, description="a loop correction that moves the active region (the frames in iSAM2) as one "
                                  "Sim(3) to within this many keyframe steps, rigid_correction_deg and "
