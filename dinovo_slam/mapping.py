@@ -36,6 +36,7 @@ from .map_io import ObservationLog
 from .types import Estimate, FactorBatch, FlowEstimator, Intrinsics
 
 log = logging.getLogger("dinovo_slam.mapping")
+UNBOUNDED_WARN_KEYFRAMES = 1000  # keyframes in iSAM2 without active_keyframes before the run warns (once)
 
 
 @dataclass
@@ -172,6 +173,7 @@ class MapService:
         self.segment_maps: list[Estimate] = []
         self._batches = 0
         self._since_retirement = 0  # batches since retirement was last due (freeze_every)
+        self._warned_unbounded = False
         self._gathered: list[FactorBatch] = []  # batches waiting for one iSAM2 update (backend.update_every)
         self._before: dict[int, np.ndarray] | None = None
         self._after: dict[int, np.ndarray] | None = None
@@ -243,6 +245,7 @@ class MapService:
         self._check_finite(batch, frame)
         t_add = time.perf_counter()
         self._retire_old_keyframes()
+        self._warn_if_unbounded()
         t_retire = time.perf_counter()
         if self._keep_observations:
             self.observations.add(batch)
@@ -279,6 +282,19 @@ class MapService:
             loops=self._loops_in_batch, frames=stats["frames"], landmarks=stats["landmarks"],
             frozen=stats["frozen_landmarks"], retired=stats["retired_frames"], factors=stats["factors"],
             rss_mb=round(current_rss_mb(), 1)))
+
+    def _warn_if_unbounded(self) -> None:
+        """Once, when every keyframe stays in iSAM2 (backend.active_keyframes=0) and they pass
+        UNBOUNDED_WARN_KEYFRAMES: from there each update and loop correction costs more with every keyframe
+        (a KITTI 00-sized drive does not fit in 24 GB; RESULTS.md, third round)."""
+        if self._warned_unbounded or self.cfg.backend.active_keyframes > 0:
+            return
+        n = self.backend.sizes()["frames"]
+        if n >= UNBOUNDED_WARN_KEYFRAMES:
+            self._warned_unbounded = True
+            log.warning("%d keyframes in iSAM2 and backend.active_keyframes=0: the map's time and memory now "
+                        "grow with every keyframe; for long drives use -c kitti_loop_long or --set "
+                        "backend.active_keyframes=200 (benchmarks/RESULTS.md)", n)
 
     def _retire_old_keyframes(self) -> None:
         """Every `freeze_every` batches (checked at each update), keyframes older than the newest

@@ -56,3 +56,25 @@ def test_gathered_batches_are_one_batch_with_the_latest_guesses() -> None:
     for f, T in both.pose_guesses_wc.items():
         np.testing.assert_array_equal(T, b.pose_guesses_wc.get(f, a.pose_guesses_wc.get(f)))
     assert FactorBatch.concat([a]) is a
+
+
+@pytest.mark.parametrize("active", [0, 20])
+def test_a_map_that_keeps_every_keyframe_warns_once_when_it_grows_long(handover, active: int, caplog,
+                                                                       monkeypatch) -> None:
+    """Without backend.active_keyframes the map's cost grows with every keyframe: past
+    UNBOUNDED_WARN_KEYFRAMES (here 10 of the drive's 40) the run says so once and names the bounded
+    preset; with active_keyframes it never does."""
+    import logging
+
+    import dinovo_slam.mapping as mapping
+
+    monkeypatch.setattr(mapping, "UNBOUNDED_WARN_KEYFRAMES", 10)
+    cfg = load_config("default", ["backend.process=false", f"backend.active_keyframes={active}"])
+    service = MapService(cfg, handover.intrinsics)
+    with caplog.at_level(logging.WARNING, logger="dinovo_slam.mapping"):
+        for k, batch in enumerate(handover.batches):
+            service.add_batch(batch, k, 0)
+    warned = [r for r in caplog.records if "active_keyframes=0" in r.getMessage()]
+    assert len(warned) == (1 if active == 0 else 0)
+    if warned:
+        assert "kitti_loop_long" in warned[0].getMessage()
