@@ -34,7 +34,7 @@ from .correlation import LEVELS, correlation, patch_features, pyramid
 from .geometry_np import damped_linear_motion, inv_pose
 from .learned_graph import ZERO_SLOT, FeatureStore, LearnedPatchGraph
 from .projective import transform_and_project, unproject_patches
-from .selector import select_patches
+from .selector import capacity_shortfall, select_patches
 from .window_outputs import WindowOutputs
 
 log = logging.getLogger("dinovo_slam.frontend")
@@ -87,6 +87,7 @@ class LearnedFrontend(WindowOutputs):
         self.refused_steps = 0
         self.updates = 0
         self.warned_depth = False
+        self.warned_cells = False  # the selector's cells fewer than patches_per_frame (said once)
         self.frozen_edges = 0
         self.edges_updated = 0
 
@@ -196,6 +197,11 @@ class LearnedFrontend(WindowOutputs):
                             "the [D > 0] mask")
                 self.warned_depth = True
         score = prior.cpu() if prior is not None else torch.ones(h, w)
+        if self.selector == "adaptive" and not self.warned_cells:
+            why = capacity_shortfall(h, w, self.cfg.selector_cell, self.cfg.patches_per_frame)
+            if why:
+                log.warning(why)
+            self.warned_cells = True
         xy = select_patches(score, self.cfg.patches_per_frame, self.cfg.selector_cell, mode=self.selector,
                             stride=1, valid=valid, generator=self.generator)
         xy_t = xy.to(self.device)

@@ -29,6 +29,21 @@ def cell_maxima(prior: torch.Tensor, cell: int) -> tuple[torch.Tensor, torch.Ten
     return scores, row * w + col
 
 
+def cell_count(h: int, w: int, cell: int) -> int:
+    """Cells of `cell` x `cell` pixels on an h x w map (border cells that do not fit whole count): the most
+    patches the adaptive selector can give a frame, one per cell."""
+    return -(-int(h) // int(cell)) * -(-int(w) // int(cell))
+
+
+def capacity_shortfall(h: int, w: int, cell: int, num: int) -> str | None:
+    """Why the adaptive selector cannot give `num` patches on an h x w map, or None when it can."""
+    cells = cell_count(h, w, cell)
+    if cells >= num:
+        return None
+    return (f"the adaptive selector's {cell}-pixel cells on the {w}x{h} map are {cells}: at most {cells} patches "
+            f"a frame, not the {num} of frontend.patches_per_frame (a smaller frontend.selector_cell gives more)")
+
+
 def select_patches(
     prior: torch.Tensor,
     num: int,

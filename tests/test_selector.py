@@ -98,3 +98,20 @@ def test_random_mode_gives_distinct_valid_pixels():
     flat = (xy[:, 1] * 12 + xy[:, 0]).long()
     assert len(xy) == 20 and flat.unique().numel() == 20
     assert valid.flatten()[flat].all()
+
+
+def test_the_adaptive_selector_gives_at_most_one_patch_a_cell_and_says_when_that_is_short():
+    """cpu_tiny's 80x24 map in 8-pixel cells has 30 cells: 32 patches asked, 30 given (one per cell), and the
+    shortfall is named; with 4-pixel cells (120) there is none. Random selection is not bound by cells."""
+    from dinovo_slam.frontend.selector import capacity_shortfall, cell_count
+
+    g = torch.Generator().manual_seed(0)
+    prior = torch.rand(24, 80, generator=g) + 0.1
+    assert cell_count(24, 80, 8) == 30
+    assert select_patches(prior, 32, 8, mode="adaptive").shape[0] == 30
+    assert select_patches(prior, 32, 4, mode="adaptive").shape[0] == 32
+    assert select_patches(prior, 32, 8, mode="random", generator=g).shape[0] == 32
+    why = capacity_shortfall(24, 80, 8, 32)
+    assert why is not None and "30" in why and "selector_cell" in why
+    assert capacity_shortfall(24, 80, 4, 32) is None
+    assert cell_count(25, 81, 8) == 4 * 11  # partial border cells count
