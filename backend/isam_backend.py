@@ -446,10 +446,10 @@ class IsamBackend:
                 if fit.within(self.cfg.rigid_correction_steps, self.cfg.rigid_correction_deg,
                               self.cfg.rigid_correction_scale):
                     return self._regauge(fit, new_poses, scales, constraints)
-            variables = self._variable_keys()
             with self._plan_lock:
                 folded = self._plan_retirement(int(retire_before)) if retire_before is not None else None
                 if folded is not None:  # its factors leave with this rebuild, its anchors come in with it
+                    variables = self._variable_keys()  # the planning left iSAM2's variables as they were
                     hs = np.asarray([h for h in folded.op.remove if self._h_slot[h] >= 0], dtype=np.int64)
                     self._h_slot[hs] = -1
                     self._num_factors -= int(hs.size)

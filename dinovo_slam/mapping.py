@@ -326,12 +326,10 @@ class MapService:
         b = self.cfg.backend
         # the re-seed rebuilds the region anyway: the frames beyond the newest active_keyframes retire in it
         # (instead of a retirement rebuilding the region again soon after; backend.retire_with_correction)
-        boundary = None
-        if b.active_keyframes > 0 and b.retire_with_correction is not None and len(frames) > b.active_keyframes:
-            beyond = self.backend.sizes()["frames"] - b.active_keyframes
-            if beyond >= max(1, b.retire_with_correction):
-                boundary = frames[-b.active_keyframes]
-        retired = self.backend.sizes()["retired_frames"]
+        sizes = self.backend.sizes()
+        boundary = frames[-b.active_keyframes] if b.active_keyframes > 0 and b.retire_with_correction is not None \
+            and sizes["frames"] - b.active_keyframes >= b.retire_with_correction else None
+        retired = sizes["retired_frames"]
         ids = list(self.backend.reseed(poses_wc, scales, constraints, retire_before=boundary))
         if self.backend.sizes()["retired_frames"] > retired:
             self._since_retirement = 0
