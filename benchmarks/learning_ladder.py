@@ -28,7 +28,8 @@ one of its architecture and the raw image's 3x3 patches (a hand-made reference),
 operator: the learned frontend run on an unseen drive (--seeds, first one) with the ground-truth flow oracle
 beside the network: for every edge of every update, the network's flow correction against the one that would
 put the edge on its true pixel (their cosine, the network's magnitude over the true one, the error by the
-true correction's size and by frame gap, the weight/error rank correlation), and the run's ATE.
+true correction's size and by frame gap, the weight/error rank correlation), the run's ATE, and how each
+edge's last measurement errs along its true flow (a fraction short of it is a scale lost every frame).
 
 speed: seconds per training step of the preset's network, the full architecture (match 128, context 384)
 against the preset's, one thread and all threads.
@@ -212,7 +213,7 @@ def cmd_operator(args: argparse.Namespace) -> dict:
     from dinovo_slam.data import open_sequence
     from dinovo_slam.frontend import build_frontend
     from dinovo_slam.frontend.oracle import OracleUpdate
-    from dinovo_slam.train.ladder import spearman
+    from dinovo_slam.train.ladder import along_flow_bias, spearman
 
     cfg = load_config(args.preset, [f"frontend.learned.weights={args.weights}", "runtime.device=cpu",
                                     *args.run_overrides])
@@ -224,6 +225,17 @@ def cmd_operator(args: argparse.Namespace) -> dict:
     fe = build_frontend(cfg.frontend, seq.intrinsics, "cpu", cfg.runtime.seed)
     oracle = OracleUpdate(fe, frames)
     rows: list[tuple] = []
+    # each edge's last measurement (the target it had when it left the window): its error and true flow
+    last: dict[tuple[int, int], np.ndarray] = {}
+    centres: list[torch.Tensor] = []
+    reproject = fe._reproject
+
+    def reproject_noted(*a, **k):
+        out = reproject(*a, **k)
+        centres[:] = [out[0][:, fe.P // 2, fe.P // 2].float()]
+        return out
+
+    fe._reproject = reproject_noted
 
     class Probe(torch.nn.Module):  # the network's update, with the oracle's answer for the same edges noted
         def __init__(self, real: torch.nn.Module) -> None:
@@ -235,6 +247,10 @@ def cmd_operator(args: argparse.Namespace) -> dict:
             _, true, ok = oracle(net, inp, corr, host, target, patch)
             rows.append((out[1].float().numpy(), true.numpy(), ok.numpy()[:, 0] > 0,
                          out[2].float().mean(-1).numpy(), (target - host).abs().numpy()))
+            host_xy = torch.as_tensor(fe.graph.p_xy[fe.graph.rows(patch.numpy())]).float()
+            error, flow = (out[1].float() - true).numpy(), (centres[0] + true - host_xy).numpy()
+            i = np.flatnonzero(ok.numpy()[:, 0] > 0)
+            last.update(zip(zip(patch.numpy()[i].tolist(), target.numpy()[i].tolist()), np.c_[error, flow][i]))
             return out
 
     fe.net.update = Probe(fe.net.update)
@@ -254,14 +270,16 @@ def cmd_operator(args: argparse.Namespace) -> dict:
                for s in [(mag >= lo) & (mag < hi)]}
     by_gap = {str(g): {"edges": int(s.sum()), "error_median": med(err[s]), "true_median": med(mag[s]),
                        "cos_median": med(cos[s])} for g in range(1, 5) for s in [gap == g]}
+    bias = along_flow_bias(np.stack(list(last.values())))
     out = {"rung": "operator", "weights": str(args.weights), "preset": args.preset, "seed": args.seeds[0],
            "ate_percent_of_path": round(100 * m.ate_rmse_m / m.path_length_m, 3), "edges": int(keep.sum()),
            "cos_median": med(cos), "magnitude_ratio_median": med(pm / np.maximum(mag, 1e-9)),
            "error_median": med(err), "true_correction_median": med(mag),
            "weight_error_spearman": round(spearman(weight, err), 4), "by_true_size": by_size, "by_gap": by_gap,
-           "machine": _machine()}
+           "final_measurement_along_flow": bias, "machine": _machine()}
     print(json.dumps({k: out[k] for k in ("ate_percent_of_path", "cos_median", "magnitude_ratio_median",
                                           "error_median", "true_correction_median", "weight_error_spearman")}))
+    print(json.dumps({"final_measurement_along_flow": bias}))
     return out
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dinovo_slam.config import load_config
-from dinovo_slam.train.ladder import SMALLEST, flow_report, overfit, smallest_clip, spearman
+from dinovo_slam.train.ladder import SMALLEST, along_flow_bias, flow_report, overfit, smallest_clip, spearman
 from dinovo_slam.train.run import build_training_net, objective_config
 
 SMALL = [*SMALLEST, "runtime.threads=1"]
@@ -45,3 +45,23 @@ def test_spearman_rank_correlation_known_answers():
     assert np.isnan(spearman(a[:2], a[:2]))
     rng = np.random.default_rng(0)
     assert abs(spearman(rng.normal(size=5000), rng.normal(size=5000))) < 0.05  # independent samples
+
+
+def test_along_flow_bias_measures_a_measurement_that_falls_short_of_its_flow():
+    rng = np.random.default_rng(0)
+    angle = rng.uniform(0, 2 * np.pi, 400)
+    size = rng.uniform(1.0, 20.0, 400)
+    flow = np.c_[np.cos(angle), np.sin(angle)] * size[:, None]
+    across = np.c_[-np.sin(angle), np.cos(angle)]
+    # 2 % short of every flow, plus a sideways error that must not count along it
+    short = np.c_[-0.02 * flow + 0.3 * across, flow]
+    b = along_flow_bias(short)
+    assert b["edges"] == 400
+    assert b["along_relative_mean"] == pytest.approx(-0.02, abs=1e-4)
+    assert b["across_abs_median"] == pytest.approx(0.3, abs=1e-4)
+    # an unbiased measurement (sideways error only) has none; lost edges (over 5 px) and still points are left out
+    fair = np.c_[0.3 * across, flow]
+    lost = np.array([[9.0, 0.0, 10.0, 0.0], [0.1, 0.0, 0.2, 0.0]])
+    b = along_flow_bias(np.r_[fair, lost])
+    assert b["edges"] == 400
+    assert abs(b["along_relative_mean"]) < 1e-4

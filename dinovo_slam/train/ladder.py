@@ -166,3 +166,28 @@ def overfit(net: nn.Module, clip: Clip, obj: ObjectiveConfig, steps: int, lr: fl
     end = flow_report(net, [clip], obj, seed)
     history.append({"step": steps, "final_epe": round(end.final_epe, 4), "final_median": round(end.final_median, 4)})
     return OverfitResult(steps, wall, start, end, history)
+
+
+def along_flow_bias(final: np.ndarray) -> dict:
+    """How each edge's last measurement errs along its true flow (rows: error x, y, true flow x, y; 1/4 px).
+
+    A measurement that falls short of the true flow by a fixed fraction makes every new frame's motion
+    that much too short: monocular scale shrinks by about that fraction a frame. Edges whose error is over
+    5 px (lost) or whose flow is under 0.5 px (no direction) are left out.
+    """
+    error, flow = final[:, :2], final[:, 2:]
+    size = np.linalg.norm(flow, axis=1)
+    keep = (np.linalg.norm(error, axis=1) < 5.0) & (size > 0.5)
+    unit = flow[keep] / size[keep, None]
+    along = (error[keep] * unit).sum(1)
+    across = error[keep, 1] * unit[:, 0] - error[keep, 0] * unit[:, 1]
+    rel = along / size[keep]
+    r = lambda x: round(float(x), 4)  # noqa: E731
+    by_size = {f"{lo}-{hi}": {"edges": int(s.sum()), "along_mean": r(along[s].mean()),
+                              "along_relative_mean": r(rel[s].mean())}
+               for lo, hi in ((0.5, 2), (2, 5), (5, 10), (10, 1000)) for s in [(size[keep] >= lo) & (size[keep] < hi)]
+               if s.any()}
+    return {"edges": int(keep.sum()), "along_relative_mean": r(rel.mean()), "along_relative_median": r(np.median(rel)),
+            "along_abs_median": r(np.median(np.abs(along))), "across_abs_median": r(np.median(np.abs(across))),
+            "by_flow_size": by_size}
+
