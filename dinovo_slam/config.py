@@ -54,9 +54,11 @@ class ClassicalFrontendConfig(Section):
 
 class LearnedFrontendConfig(Section):
     """Keys of the learned frontends (`frontend.kind=dinovo` or `dpvo`); their patch graph is at 1/4 resolution."""
-    weights: str | None = Field(None, description="a checkpoint file (ours, Depth Anything v2 ViT-S after "
-                                "training, DPVO's dpvo.pth), or `random` for an untrained network (tests and "
-                                "benchmarks only); none = an error naming the options")
+    weights: str | None = Field("shipped", description="a checkpoint file (ours, Depth Anything v2 ViT-S after "
+                                "training, DPVO's dpvo.pth); `shipped` (the default) = the small network trained "
+                                "on this project's synthetic drives that the repository ships "
+                                "(weights/train_cpu_synthetic.pt, frontend.kind=dinovo only); `random` for an "
+                                "untrained network (tests and benchmarks only); none = an error naming the options")
     net: Literal["vits14", "tiny"] = Field("vits14", description="architecture of a `random` dinovo network "
                                             "(tiny: the reduced ViT for tests); checkpoints carry their own")
     keyframe_thresh: float = Field(15.0, ge=0.0, description="a keyframe whose neighbours' mean flow is below "

@@ -5,6 +5,7 @@ Importing this package touches neither CUDA nor any weights; frontends are built
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 from dinovo_slam.config import FrontendConfig
 from dinovo_slam.errors import WeightsError
@@ -27,6 +28,9 @@ def build_frontend(cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "c
             "depth_anything_v2_vits.pth plus training (dinovo train), DPVO's dpvo.pth for frontend.kind=dpvo; "
             "--set frontend.learned.weights=random for an untrained network (tests and benchmarks only); "
             "or --set frontend.kind=classical, the weight-free frontend")
+    if weights == SHIPPED_WEIGHTS:
+        weights = shipped_weights(cfg.kind)
+        cfg = cfg.model_copy(update={"learned": cfg.learned.model_copy(update={"weights": str(weights)})})
     from .learned import STRIDE, LearnedFrontend
 
     frontend = LearnedFrontend(cfg, intrinsics, device=device, seed=seed, net=_learned_net(cfg, device, seed))
@@ -35,6 +39,22 @@ def build_frontend(cfg: FrontendConfig, intrinsics: Intrinsics, device: str = "c
 
 
 RANDOM_WEIGHTS = "random"
+SHIPPED_WEIGHTS = "shipped"
+# the small network trained on this project's synthetic drives (weights/README.md), at the repository's root
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "train_cpu_synthetic.pt"
+
+
+def shipped_weights(kind: str) -> Path:
+    """The checkpoint that `frontend.learned.weights=shipped` (the default) names, for `kind`."""
+    if kind != "dinovo":
+        raise WeightsError(
+            f"frontend.kind={kind}: the shipped checkpoint is a dinovo network; give this kind's weights with "
+            "--weights FILE (DPVO's dpvo.pth for frontend.kind=dpvo), or --set frontend.kind=classical")
+    if not SHIPPED_CHECKPOINT.is_file():
+        raise WeightsError(
+            f"the shipped checkpoint {SHIPPED_CHECKPOINT} is not there (an install without the repository's "
+            "weights/ folder): give --weights FILE, or --set frontend.kind=classical")
+    return SHIPPED_CHECKPOINT
 
 
 def _learned_net(cfg: FrontendConfig, device: str, seed: int):

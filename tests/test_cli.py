@@ -117,7 +117,8 @@ def test_run_unknown_preset_lists_the_presets(tiny_kitti: Path, tmp_path: Path) 
 
 def test_run_missing_weights_fails_before_processing(tiny_kitti: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    res = dinovo("run", tiny_kitti, "--set", "frontend.kind=dinovo", "--out", out, cwd=tmp_path)
+    res = dinovo("run", tiny_kitti, "--set", "frontend.kind=dinovo", "--set", "frontend.learned.weights=none",
+                 "--out", out, cwd=tmp_path)
     assert res.returncode != 0
     assert res.returncode == 2
     assert "Traceback" not in res.stderr

@@ -96,6 +96,21 @@ def test_missing_weights_is_an_error_naming_the_options():
         assert "--weights" in msg and "frontend.kind=classical" in msg and "random" in msg
 
 
+def test_the_default_weights_are_the_shipped_network():
+    from dinovo_slam.frontend import SHIPPED_CHECKPOINT
+    from dinovo_slam.frontend.weights import load_net
+
+    fe = build_frontend(FrontendConfig(kind="dinovo"), INTR)
+    shipped = load_net(SHIPPED_CHECKPOINT, "dinovo")
+    assert fe.cfg.learned.weights == str(SHIPPED_CHECKPOINT)
+    assert fe.net.net_config == shipped.net_config and fe.net.net_config.backbone == "tiny"
+    a, b = fe.net.state_dict(), shipped.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # it is a dinovo network: DPVO's kind still needs its own weights, and says so
+    with pytest.raises(WeightsError, match="dpvo.pth"):
+        build_frontend(FrontendConfig(kind="dpvo"), INTR)
+
+
 def test_random_networks_are_seeded():
     cfg = FrontendConfig(kind="dinovo", learned={"weights": "random", "net": "tiny"})
     a = build_frontend(cfg, INTR, seed=3).net.state_dict()
