@@ -1,6 +1,7 @@
 # The small learned frontend that `dinovo train -c train_cpu` trains on this project's synthetic worlds (a tiny
 # ViT + DPT, 32 matching / 128 context channels), run the way it was trained: 320x96 synthetic drives, 32
-# patches a frame, float32. Needs its weights: --weights FILE (benchmarks/learning_ladder.py track).
+# patches a frame, float32. Its weights: the shipped weights/train_cpu_synthetic.pt (the default),
+# or --weights FILE for another network of that architecture.
 # Thresholds in 1/4-resolution pixels are halved against the defaults (DPVO's, for ~640-px-wide images): the
 # same camera motion moves these 320-px-wide images half as many pixels.
 base: cpu                # its short windows: training's edges span at most 3 clip members (edge_radius)
