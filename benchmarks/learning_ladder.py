@@ -249,8 +249,9 @@ def cmd_operator(args: argparse.Namespace) -> dict:
                          out[2].float().mean(-1).numpy(), (target - host).abs().numpy()))
             host_xy = torch.as_tensor(fe.graph.p_xy[fe.graph.rows(patch.numpy())]).float()
             error, flow = (out[1].float() - true).numpy(), (centres[0] + true - host_xy).numpy()
+            w = out[2].float().mean(-1, keepdim=True).numpy()
             i = np.flatnonzero(ok.numpy()[:, 0] > 0)
-            last.update(zip(zip(patch.numpy()[i].tolist(), target.numpy()[i].tolist()), np.c_[error, flow][i]))
+            last.update(zip(zip(patch.numpy()[i].tolist(), target.numpy()[i].tolist()), np.c_[error, flow, w][i]))
             return out
 
     fe.net.update = Probe(fe.net.update)

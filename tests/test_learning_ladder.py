@@ -65,3 +65,8 @@ def test_along_flow_bias_measures_a_measurement_that_falls_short_of_its_flow():
     b = along_flow_bias(np.r_[fair, lost])
     assert b["edges"] == 400
     assert abs(b["along_relative_mean"]) < 1e-4
+    # with weights: the mean the bundle adjustment sees (short edges weighted 3x as much as fair ones)
+    both = np.r_[np.c_[short, np.full(400, 3.0)], np.c_[fair, np.ones(400)]]
+    b = along_flow_bias(both)
+    assert b["along_relative_mean"] == pytest.approx(-0.01, abs=1e-4)
+    assert b["along_relative_weighted_mean"] == pytest.approx(-0.015, abs=1e-4)

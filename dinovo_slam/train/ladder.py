@@ -169,13 +169,14 @@ def overfit(net: nn.Module, clip: Clip, obj: ObjectiveConfig, steps: int, lr: fl
 
 
 def along_flow_bias(final: np.ndarray) -> dict:
-    """How each edge's last measurement errs along its true flow (rows: error x, y, true flow x, y; 1/4 px).
+    """How each edge's last measurement errs along its true flow (rows: error x, y, true flow x, y; 1/4 px;
+    optionally a fifth column, the edge's weight, for the mean the bundle adjustment sees).
 
     A measurement that falls short of the true flow by a fixed fraction makes every new frame's motion
     that much too short: monocular scale shrinks by about that fraction a frame. Edges whose error is over
     5 px (lost) or whose flow is under 0.5 px (no direction) are left out.
     """
-    error, flow = final[:, :2], final[:, 2:]
+    error, flow = final[:, :2], final[:, 2:4]
     size = np.linalg.norm(flow, axis=1)
     keep = (np.linalg.norm(error, axis=1) < 5.0) & (size > 0.5)
     unit = flow[keep] / size[keep, None]
@@ -187,7 +188,11 @@ def along_flow_bias(final: np.ndarray) -> dict:
                               "along_relative_mean": r(rel[s].mean())}
                for lo, hi in ((0.5, 2), (2, 5), (5, 10), (10, 1000)) for s in [(size[keep] >= lo) & (size[keep] < hi)]
                if s.any()}
-    return {"edges": int(keep.sum()), "along_relative_mean": r(rel.mean()), "along_relative_median": r(np.median(rel)),
+    out = {"edges": int(keep.sum()), "along_relative_mean": r(rel.mean()), "along_relative_median": r(np.median(rel)),
             "along_abs_median": r(np.median(np.abs(along))), "across_abs_median": r(np.median(np.abs(across))),
             "by_flow_size": by_size}
+    if final.shape[1] > 4:
+        w = final[keep, 4]
+        out["along_relative_weighted_mean"] = r((w * rel).sum() / max(w.sum(), 1e-12))
+    return out
 
