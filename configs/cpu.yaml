@@ -2,7 +2,8 @@
 # the target (benchmarks/frontend_speed.py --config cpu). The update operator costs ~5 MFLOP per edge per
 # iteration, so the edge count is what this preset controls: fewer, better-spread patches (the paper's point:
 # the adaptive selector picks them), shorter patch lifetime and removal window, networks in bfloat16 where the CPU has it.
-# Needs weights: --weights FILE (or frontend.learned.weights=random for benchmarks only).
+# Weights: --weights FILE with a ViT-S checkpoint. Without it the default, the shipped tiny network
+# (weights/train_cpu_synthetic.pt), is loaded: it was trained at 320x96, which -c cpu_tiny runs.
 base: default
 frontend:
   kind: dinovo

@@ -195,4 +195,3 @@ def along_flow_bias(final: np.ndarray) -> dict:
         w = final[keep, 4]
         out["along_relative_weighted_mean"] = r((w * rel).sum() / max(w.sum(), 1e-12))
     return out
-
